@@ -7,6 +7,9 @@
 //! inference. After criterion's report a summary table is printed:
 //! `preset size mode ms/pair pairs/s GFLOP/pair GFLOP/s %peak`. "pair" runs both encoders;
 //! "stream" reuses the previous frame's encoding (one encoder pass per pair, as in a video).
+//! A stage breakdown follows (encoder, correlation + latent cost encoder, one decoder
+//! iteration, triple head); `FLOWLOOP_BENCH_PRESET=tiny` limits it to one preset, and a
+//! criterion filter that matches nothing (e.g. `-- none`) skips the criterion part.
 
 #![allow(clippy::expect_used, clippy::unwrap_used)]
 
@@ -177,5 +180,101 @@ fn bench(c: &mut Criterion) {
     }
 }
 
-criterion_group!(benches, bench);
+/// Median seconds of `reps` runs of `f` (after one warm-up run).
+fn time_it(reps: usize, mut f: impl FnMut()) -> f64 {
+    f();
+    let mut v: Vec<f64> = (0..reps)
+        .map(|_| {
+            let t = Instant::now();
+            f();
+            t.elapsed().as_secs_f64()
+        })
+        .collect();
+    v.sort_by(f64::total_cmp);
+    v[v.len() / 2]
+}
+
+/// Where the time of one streamed pair goes, from the public API: one encoder pass, the flow
+/// with one decoder iteration (correlation + latent cost encoder + one iteration), each further
+/// iteration, and the triple head.
+fn stage_breakdown() {
+    println!(
+        "\nstage breakdown (median ms): {:<6} {:>8} {:>8} {:>10} {:>9} {:>6} {:>7}",
+        "preset", "WxH", "encode", "corr+cost", "per-iter", "iters", "heads"
+    );
+    let dev = Device::Cpu;
+    let only = std::env::var("FLOWLOOP_BENCH_PRESET").ok();
+    for (preset, h, w) in CASES {
+        if only.as_deref().is_some_and(|o| o != preset) {
+            continue;
+        }
+        let cfg = ModelConfig::preset(preset).expect("preset");
+        let reps = if preset == "tiny" { 7 } else { 2 };
+        let net = constant_net(&cfg, &dev);
+        let img0 = Tensor::randn(0f32, 0.5, (1, 3, h, w), &dev).expect("randn");
+        let img1 = Tensor::randn(0f32, 0.5, (1, 3, h, w), &dev).expect("randn");
+        let k = flowloop::geometry::PinholeIntrinsics::new(
+            w as f64 / 2.0,
+            w as f64 / 2.0,
+            w as f64 / 2.0,
+            h as f64 / 2.0,
+            w as u32,
+            h as u32,
+        )
+        .expect("camera");
+        let intr = net.intrinsics_input(&[k], h, w, &dev).expect("intrinsics");
+        let iters = cfg.flow.decoder.iters;
+        let fnet = net.flow_net();
+        let e0 = fnet.encode(&img0).expect("encode");
+        let e1 = fnet.encode(&img1).expect("encode");
+        let enc = time_it(reps, || {
+            let _ = fnet.encode(&img1).expect("encode");
+        });
+        let one = time_it(reps, || {
+            let _ = fnet.flow_from_encoded(&e0, &e1, 1, false).expect("flow");
+        });
+        let all = time_it(reps, || {
+            let _ = fnet
+                .flow_from_encoded(&e0, &e1, iters, false)
+                .expect("flow");
+        });
+        let full = time_it(reps, || {
+            let _ = net
+                .forward_encoded(&e0, &e1, &intr, iters, false)
+                .expect("forward");
+        });
+        let per_iter = (all - one) / (iters.max(2) - 1) as f64;
+        println!(
+            "                             {:<6} {:>8} {:>8.1} {:>10.1} {:>9.1} {:>6} {:>7.1}",
+            preset,
+            format!("{w}x{h}"),
+            enc * 1e3,
+            (one - per_iter) * 1e3,
+            per_iter * 1e3,
+            iters,
+            (full - all) * 1e3
+        );
+        // The same split of the analytic FLOP count.
+        let enc_f = flowloop::heads::encoder_forward_flops(&cfg.flow, 1, h, w);
+        let f1 = flowloop::heads::flow_forward_flops(&cfg.flow, 1, h, w, 1);
+        let fi = flowloop::heads::flow_forward_flops(&cfg.flow, 1, h, w, iters.max(2));
+        let it_f = (fi - f1) / (iters.max(2) - 1) as f64;
+        println!(
+            "                       GFLOP {:<6} {:>8} {:>8.3} {:>10.3} {:>9.3} {:>6} {:>7.3}",
+            preset,
+            format!("{w}x{h}"),
+            enc_f / 1e9,
+            (f1 - it_f - 2.0 * enc_f) / 1e9,
+            it_f / 1e9,
+            iters,
+            flowloop::heads::head_forward_flops(&cfg, 1, h, w) / 1e9
+        );
+    }
+}
+
+fn breakdown(_c: &mut Criterion) {
+    stage_breakdown();
+}
+
+criterion_group!(benches, bench, breakdown);
 criterion_main!(benches);

@@ -594,6 +594,7 @@ fn triangulation_between_keyframes_recovers_points() {
 mod learned {
     use candle_core::{DType, Device, Tensor, Var};
     use candle_nn::{VarBuilder, VarMap};
+    use flowloop::input::FrameImage;
     use flowloop::place_recognition::Describer;
     use flowloop::place_recognition::learned::distill::{
         at_distance, attention_map, best_teacher, hwgq, hwgq_step, info_nce, shared_knowledge,
@@ -601,8 +602,9 @@ mod learned {
     };
     use flowloop::place_recognition::learned::train::{optimizer, rng};
     use flowloop::place_recognition::learned::{
-        KdMode, LearnedDescriber, PlaceBatch, StudentTrainer, TeacherSet, TrainParams, VprNet,
-        VprNetConfig, load_networks, save_weights, seeded_var_builder,
+        KdMode, LearnedDescriber, MixedSource, PlaceBank, PlaceBatch, PlaceSource, StudentTrainer,
+        TeacherSet, TrainParams, VprNet, VprNetConfig, load_networks, save_weights,
+        seeded_var_builder,
     };
     use rand::SeedableRng;
 
@@ -930,6 +932,112 @@ mod learned {
         assert!(good < 1e-5 && bad > 10.0, "{good} {bad}");
         let _ = Var::zeros(1, DType::F32, &dev);
         let _ = rng(0);
+    }
+
+    /// Place `i` of a bank is a constant image of value `i / 64` (well-lit view) and its hard
+    /// view a darker copy, so a batch's places can be read back from its `easy` tensor.
+    fn constant_pairs(n: usize, offset: usize) -> (Vec<FrameImage>, Vec<FrameImage>) {
+        let img = |v: u8| FrameImage::Rgb(image::RgbImage::from_pixel(64, 32, image::Rgb([v; 3])));
+        (0..n)
+            .map(|i| {
+                let v = (4 * (i + offset)) as u8;
+                (img(v), img(v / 2))
+            })
+            .unzip()
+    }
+
+    fn places_of(batch: &PlaceBatch) -> Vec<usize> {
+        let v = batch
+            .easy
+            .mean((1, 2, 3))
+            .unwrap()
+            .to_vec1::<f32>()
+            .unwrap();
+        v.iter()
+            .map(|x| (x * 255.0 / 4.0).round() as usize)
+            .collect()
+    }
+
+    #[test]
+    fn aligned_pairs_mix_with_another_source_and_keep_neighbours_apart() {
+        let (db, q) = constant_pairs(12, 0);
+        let mut real = PlaceBank::from_aligned(&db, &q, 32, 64).expect("bank");
+        real.exclusion = 1;
+        let (db2, q2) = constant_pairs(20, 30);
+        let mut synth = PlaceBank::from_aligned(&db2, &q2, 32, 64).expect("bank");
+        let mut r = rng(3);
+        for _ in 0..50 {
+            let b = real.batch(5, &mut r).expect("batch");
+            let mut p = places_of(&b);
+            p.sort_unstable();
+            // Drawn at least two files apart: no neighbour is a false negative.
+            assert!(p.windows(2).all(|w| w[1] >= w[0] + 2), "{p:?}");
+        }
+        let mut mixed = MixedSource {
+            primary: &mut synth,
+            secondary: &mut real,
+            share: 0.25,
+        };
+        let b = mixed.batch(8, &mut r).expect("mixed");
+        assert_eq!(b.easy.dims(), &[8, 3, 32, 64]);
+        assert_eq!(b.hard.dims(), &[8, 3, 32, 64]);
+        let p = places_of(&b);
+        // 6 of 8 from the primary source (places 30..50), 2 from the real pairs (0..12).
+        assert!(p[..6].iter().all(|&i| (30..50).contains(&i)), "{p:?}");
+        assert!(p[6..].iter().all(|&i| i < 12), "{p:?}");
+        // Too many places for the exclusion window, mismatched folders, a bad share.
+        real.exclusion = 5;
+        let e = real.batch(4, &mut r).expect_err("cannot fit");
+        assert!(e.to_string().contains("apart"), "{e}");
+        assert!(PlaceBank::from_aligned(&db, &q[..3], 32, 64).is_err());
+        let mut bad = MixedSource {
+            primary: &mut synth,
+            secondary: &mut real,
+            share: 1.5,
+        };
+        assert!(bad.batch(4, &mut r).is_err());
+    }
+
+    #[test]
+    fn student_fine_tuning_starts_from_the_saved_weights() {
+        let t = tiny_teacher();
+        let a = StudentTrainer::new(&tiny_student(), &t, 1, KdMode::Full, 1).expect("a");
+        let dir = crate::common::tempdir();
+        let path = dir.path().join("student.safetensors");
+        save_weights(&a.varmap, &["student"], &tiny_student(), &path).expect("save");
+        let b = StudentTrainer::new(&tiny_student(), &t, 1, KdMode::Full, 2).expect("b");
+        let x = images(2, 4);
+        let da = a.net.forward(&x).unwrap().descriptor;
+        let before = (&da - b.net.forward(&x).unwrap().descriptor)
+            .unwrap()
+            .abs()
+            .unwrap()
+            .max_all()
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap();
+        assert!(before > 1e-3, "two seeds should differ: {before}");
+        b.init_from(&path).expect("init");
+        let after = (&da - b.net.forward(&x).unwrap().descriptor)
+            .unwrap()
+            .abs()
+            .unwrap()
+            .max_all()
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap();
+        assert!(after < 1e-6, "{after}");
+        // Weights of another architecture: the error names the file and the tensor.
+        let other = VprNetConfig {
+            dims: vec![8, 8, 8],
+            ..tiny_student()
+        };
+        let c = StudentTrainer::new(&other, &t, 1, KdMode::Full, 3).expect("c");
+        let e = c.init_from(&path).expect_err("mis-shaped");
+        assert!(
+            e.to_string().contains("student.safetensors") && e.to_string().contains("shape"),
+            "{e}"
+        );
     }
 
     #[test]

@@ -392,24 +392,55 @@ impl Decoder {
 }
 
 /// Convex x8 upsampling of `flow` `[B, 2, h, w]` with `mask` `[B, 9*64, h, w]` (RAFT).
+///
+/// Mask channel `k * 64 + s` is the logit of neighbour `k = 3 dy + dx` for sub-pixel
+/// `s = 8 sy + sx`; the softmax over the nine neighbours and the weighted sum are unrolled over
+/// `k` on contiguous `[B, 64, h w]` slices (element-wise work only: candle's reductions over a
+/// middle axis are several times slower).
 pub(crate) fn convex_upsample(flow: &Tensor, mask: &Tensor) -> Result<Tensor> {
     let (b, _, h, w) = flow.dims4()?;
-    let m = softmax(&mask.reshape(vec![b, 1, 9, 8, 8, h, w])?, 2)?;
+    let hw = h * w;
+    let m = mask.reshape((b, 9, 64, hw))?;
+    let logits = (0..9)
+        .map(|k| m.narrow(1, k, 1))
+        .collect::<Result<Vec<_>>>()?;
+    // The softmax does not depend on a common shift: the max is only for range (no gradient).
+    let mut mx = logits[0].clone();
+    for l in &logits[1..] {
+        mx = mx.maximum(l)?;
+    }
+    let mx = mx.detach();
     let f8 = (flow * 8.0)?;
     // Edge replication (RAFT's `unfold` pads with zeros, which pulls border pixels towards zero
     // flow until the mask learns to avoid the padding; at the small sizes the tiny preset runs
     // at, half of the cells touch the border).
     let fp = f8.pad_with_same(2, 1, 1)?.pad_with_same(3, 1, 1)?;
-    let mut nb = Vec::with_capacity(9);
-    for dy in 0..3 {
-        for dx in 0..3 {
-            nb.push(fp.narrow(2, dy, h)?.narrow(3, dx, w)?);
-        }
+    let mut num: Option<Tensor> = None;
+    let mut den: Option<Tensor> = None;
+    for (k, logit) in logits.iter().enumerate() {
+        let (dy, dx) = (k / 3, k % 3);
+        let e = logit.broadcast_sub(&mx)?.exp()?; // [B, 1, 64, hw]
+        let nb = fp
+            .narrow(2, dy, h)?
+            .narrow(3, dx, w)?
+            .contiguous()?
+            .reshape((b, 2, 1, hw))?;
+        let t = e.broadcast_mul(&nb)?; // [B, 2, 64, hw]
+        num = Some(match num {
+            None => t,
+            Some(a) => (a + t)?,
+        });
+        den = Some(match den {
+            None => e,
+            Some(a) => (a + e)?,
+        });
     }
-    // [B, 2, 9, 1, 1, h, w]
-    let nb = Tensor::stack(&nb, 2)?.reshape(vec![b, 2, 9, 1, 1, h, w])?;
-    let up = m.broadcast_mul(&nb)?.sum(2)?; // [B, 2, 8, 8, h, w]
-    up.permute((0, 1, 4, 2, 5, 3))?
+    let (Some(num), Some(den)) = (num, den) else {
+        candle_core::bail!("unreachable: nine neighbours");
+    };
+    let up = num.broadcast_div(&den)?; // [B, 2, 64, hw]
+    up.reshape((b, 2, 8, 8, h, w))?
+        .permute((0, 1, 4, 2, 5, 3))?
         .contiguous()?
         .reshape((b, 2, 8 * h, 8 * w))
 }
@@ -436,6 +467,55 @@ mod tests {
                 }
             }
         }
+    }
+
+    /// Random flow and logits (large ones included) against a per-pixel loop of RAFT's formula
+    /// with edge replication.
+    #[test]
+    fn convex_upsampling_matches_a_naive_loop() {
+        let dev = Device::Cpu;
+        let (b, h, w) = (2, 3, 5);
+        let flow = Tensor::randn(0f32, 2.0, (b, 2, h, w), &dev).unwrap();
+        let mask = Tensor::randn(0f32, 30.0, (b, 576, h, w), &dev).unwrap();
+        let up = convex_upsample(&flow, &mask).unwrap();
+        assert_eq!(up.dims(), &[b, 2, 8 * h, 8 * w]);
+        let fl: Vec<f32> = flow.flatten_all().unwrap().to_vec1().unwrap();
+        let ml: Vec<f32> = mask.flatten_all().unwrap().to_vec1().unwrap();
+        let ul: Vec<f32> = up.flatten_all().unwrap().to_vec1().unwrap();
+        let fv = |bi: usize, c: usize, y: i64, x: i64| {
+            let (y, x) = (
+                y.clamp(0, h as i64 - 1) as usize,
+                x.clamp(0, w as i64 - 1) as usize,
+            );
+            8.0 * f64::from(fl[((bi * 2 + c) * h + y) * w + x])
+        };
+        let mut worst = 0.0f64;
+        for bi in 0..b {
+            for y in 0..h {
+                for x in 0..w {
+                    for s in 0..64 {
+                        let lg: Vec<f64> = (0..9)
+                            .map(|k| f64::from(ml[((bi * 576 + k * 64 + s) * h + y) * w + x]))
+                            .collect();
+                        let mx = lg.iter().copied().fold(f64::MIN, f64::max);
+                        let e: Vec<f64> = lg.iter().map(|l| (l - mx).exp()).collect();
+                        let z: f64 = e.iter().sum();
+                        for c in 0..2 {
+                            let want: f64 = (0..9)
+                                .map(|k| {
+                                    let (dy, dx) = ((k / 3) as i64 - 1, (k % 3) as i64 - 1);
+                                    e[k] / z * fv(bi, c, y as i64 + dy, x as i64 + dx)
+                                })
+                                .sum();
+                            let (yy, xx) = (8 * y + s / 8, 8 * x + s % 8);
+                            let got = f64::from(ul[((bi * 2 + c) * 8 * h + yy) * 8 * w + xx]);
+                            worst = worst.max((got - want).abs());
+                        }
+                    }
+                }
+            }
+        }
+        assert!(worst < 1e-4, "{worst}");
     }
 
     #[test]

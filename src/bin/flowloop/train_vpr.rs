@@ -2,7 +2,7 @@
 //! night / winter renders of the city, with checkpoints, resume and a provenance file.
 
 use anyhow::{Context, Result, bail};
-use flowloop::place_recognition::evaluate_recall;
+use flowloop::input::FrameImage;
 use flowloop::place_recognition::learned::session::{
     Progress, RunOptions, RunSummary, train_student, train_teachers,
 };
@@ -10,9 +10,11 @@ use flowloop::place_recognition::learned::synth_data::{
     SynthPlaces, Traversals, synth_place_bank, synth_traversals,
 };
 use flowloop::place_recognition::learned::{
-    KdMode, TeacherSet, TrainParams, VprNetConfig, load_networks,
+    KdMode, LearnedDescriber, MixedSource, PlaceBank, PlaceSource, TeacherSet, TrainParams,
+    VprNetConfig, load_networks,
 };
-use flowloop::place_recognition::{Describer, PlaceError};
+use flowloop::place_recognition::{Describer, PlaceError, RawDescriptor};
+use flowloop::place_recognition::{evaluate_recall, load_images};
 use flowloop::synth::{Condition, TrajectoryKind};
 use std::path::PathBuf;
 use std::time::Instant;
@@ -79,6 +81,83 @@ pub struct Args {
     /// Frames of the held-out day / night evaluation route.
     #[arg(long, default_value_t = 300)]
     eval_frames: usize,
+    /// Real training pairs: database images of a traversal (file order = place order), the
+    /// well-lit views. Needs `--real-queries`.
+    #[arg(long, requires = "real_queries")]
+    real_database: Option<PathBuf>,
+    /// Real training pairs: query images of another traversal of the same route, the hard
+    /// views.
+    #[arg(long, requires = "real_database")]
+    real_queries: Option<PathBuf>,
+    /// Train on real pairs `START..END` only (0-based file indices, `END` exclusive and
+    /// optional); the others are held out and evaluated at the end. Default: all.
+    #[arg(long)]
+    real_train: Option<String>,
+    /// Fraction of each batch drawn from the real pairs.
+    #[arg(long, default_value_t = 0.25)]
+    real_share: f64,
+    /// Real pairs within this many files of each other are never in one batch (neighbouring
+    /// frames are nearly the same view).
+    #[arg(long, default_value_t = 1)]
+    real_exclusion: usize,
+    /// Random translation of the hard real view, pixels (0: none).
+    #[arg(long, default_value_t = 0)]
+    real_shift: usize,
+    /// Start the student from these weights (fine-tuning), e.g. `weights/vpr/student.safetensors`.
+    #[arg(long)]
+    init_student: Option<PathBuf>,
+}
+
+/// Real aligned pairs: the training bank of the selected pairs and the held-out rest.
+struct RealPairs {
+    bank: PlaceBank,
+    train: usize,
+    held_out: Option<(Vec<FrameImage>, Vec<FrameImage>)>,
+}
+
+fn real_pairs(args: &Args, h: usize, w: usize) -> Result<Option<RealPairs>> {
+    let (Some(db_dir), Some(q_dir)) = (&args.real_database, &args.real_queries) else {
+        return Ok(None);
+    };
+    let mut db = load_images(db_dir)?;
+    let mut q = load_images(q_dir)?;
+    if db.len() != q.len() {
+        bail!(
+            "{} has {} images, {} has {}: real pairs need aligned folders",
+            db_dir.display(),
+            db.len(),
+            q_dir.display(),
+            q.len()
+        );
+    }
+    let range = match &args.real_train {
+        Some(text) => crate::vpr_eval::parse_range(text)?,
+        None => 0..db.len(),
+    };
+    let range = range.start..range.end.min(db.len());
+    if range.is_empty() {
+        bail!("--real-train selects none of the {} real pairs", db.len());
+    }
+    let (mut held_db, mut held_q) = (Vec::new(), Vec::new());
+    let (mut train_db, mut train_q) = (Vec::new(), Vec::new());
+    for (i, (d, qq)) in db.drain(..).zip(q.drain(..)).enumerate() {
+        if range.contains(&i) {
+            train_db.push(d);
+            train_q.push(qq);
+        } else {
+            held_db.push(d);
+            held_q.push(qq);
+        }
+    }
+    let n = train_db.len();
+    let mut bank = PlaceBank::from_aligned(&train_db, &train_q, h, w)?;
+    bank.max_shift = args.real_shift;
+    bank.exclusion = args.real_exclusion;
+    Ok(Some(RealPairs {
+        bank,
+        train: n,
+        held_out: (!held_db.is_empty()).then_some((held_db, held_q)),
+    }))
 }
 
 /// Held-out evaluation data: a `loop` route through another city, day database and night
@@ -135,6 +214,33 @@ fn append_provenance(out: &std::path::Path, entry: serde_json::Value) -> Result<
     Ok(())
 }
 
+/// Recall (tolerance 1) of every network of `weights` and of the raw baseline on the held-out
+/// real pairs, printed and returned as JSON.
+fn held_out_recall(
+    weights: &std::path::Path,
+    db: &[FrameImage],
+    q: &[FrameImage],
+) -> Result<serde_json::Value> {
+    let (_, nets) = load_networks(weights)?;
+    let mut models: Vec<Box<dyn Describer>> = vec![Box::new(RawDescriptor::default())];
+    for (name, net) in nets {
+        models.push(Box::new(LearnedDescriber::new(net, name)));
+    }
+    let mut out = Vec::new();
+    for m in &models {
+        let r = evaluate_recall(m.as_ref(), db, q, 1)?;
+        eprintln!(
+            "held-out real pairs ({}): {} R@1 {:.3} R@5 {:.3}",
+            db.len(),
+            r.model,
+            r.recall_at_1,
+            r.recall_at_5
+        );
+        out.push(serde_json::to_value(&r)?);
+    }
+    Ok(serde_json::Value::Array(out))
+}
+
 /// Runs `flowloop train-vpr`.
 pub fn run(args: Args) -> Result<()> {
     let started = Instant::now();
@@ -159,6 +265,15 @@ pub fn run(args: Args) -> Result<()> {
     let t0 = Instant::now();
     let mut bank = synth_place_bank(&data, teacher_cfg.input_height, teacher_cfg.input_width)?;
     eprintln!("  {:.1} s", t0.elapsed().as_secs_f64());
+    let mut real = real_pairs(&args, teacher_cfg.input_height, teacher_cfg.input_width)?;
+    if let Some(r) = &real {
+        eprintln!(
+            "{} real training pairs, {} of each batch of {}",
+            r.train,
+            ((args.batch as f64) * args.real_share).round(),
+            args.batch
+        );
+    }
     eprintln!(
         "rendering the held-out day/night route ({} frames) ...",
         args.eval_frames
@@ -166,6 +281,14 @@ pub fn run(args: Args) -> Result<()> {
     let held_out = eval_data(args.eval_frames)?;
     let eval = |d: &dyn Describer| -> Result<f64, PlaceError> {
         Ok(evaluate_recall(d, &held_out.database, &held_out.queries, 1)?.recall_at_1)
+    };
+    let mut source: Box<dyn PlaceSource + '_> = match real.as_mut() {
+        Some(r) => Box::new(MixedSource {
+            primary: &mut bank,
+            secondary: &mut r.bank,
+            share: args.real_share,
+        }),
+        None => Box::new(&mut bank),
     };
     let mut summaries: Vec<RunSummary> = Vec::new();
     let mut report = print_progress;
@@ -178,12 +301,13 @@ pub fn run(args: Args) -> Result<()> {
             checkpoint_every: args.checkpoint_every,
             eval_every: args.eval_every,
             resume: args.resume,
+            init: None,
         };
         let mut teachers = TeacherSet::new(&teacher_cfg, args.teachers, args.seed)?;
         let s = train_teachers(
             &mut teachers,
             &teacher_cfg,
-            &mut bank,
+            source.as_mut(),
             &opts,
             Some(&eval),
             &mut report,
@@ -205,6 +329,7 @@ pub fn run(args: Args) -> Result<()> {
             checkpoint_every: args.checkpoint_every,
             eval_every: args.eval_every,
             resume: args.resume,
+            init: args.init_student.clone(),
         };
         let (s, st) = train_student(
             &args.name,
@@ -212,7 +337,7 @@ pub fn run(args: Args) -> Result<()> {
             &tcfg,
             &used,
             args.kd,
-            &mut bank,
+            source.as_mut(),
             &opts,
             Some(&eval),
             &mut report,
@@ -220,7 +345,12 @@ pub fn run(args: Args) -> Result<()> {
         eprintln!("importance softmax(phi) per layer: {:?}", st.importance()?);
         summaries.push(s);
     }
+    drop(source);
     for s in &summaries {
+        let real_eval = match real.as_ref().and_then(|r| r.held_out.as_ref()) {
+            Some((db, q)) => held_out_recall(&s.weights, db, q)?,
+            None => serde_json::Value::Null,
+        };
         append_provenance(
             &args.out,
             serde_json::json!({
@@ -240,6 +370,14 @@ pub fn run(args: Args) -> Result<()> {
                 "eval_route": {"world_seed": 1001, "route_seed": 7, "trajectory": "loop",
                                "frames": args.eval_frames, "size": "128x64",
                                "database": "day", "queries": "night, half a step along"},
+                "real_pairs": {
+                    "database": args.real_database, "queries": args.real_queries,
+                    "train_pairs": real.as_ref().map(|r| r.train), "train_range": args.real_train,
+                    "share": args.real_share,
+                    "shift_px": args.real_shift, "exclusion": args.real_exclusion,
+                },
+                "init_student": args.init_student,
+                "eval_real_held_out_tolerance_1": real_eval,
             }),
         )?;
         println!(

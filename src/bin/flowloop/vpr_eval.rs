@@ -29,9 +29,35 @@ pub struct Args {
     /// Raw baseline thumbnail size `WxH`.
     #[arg(long, default_value = "64x32")]
     raw_size: String,
+    /// Evaluate only files `START..END` of both folders (0-based, `END` exclusive and optional),
+    /// e.g. `250..` to leave out pairs a model was fine-tuned on.
+    #[arg(long)]
+    range: Option<String>,
     /// Print JSON (keys `recall_at_1 recall_at_5 recall_at_10`; a list when several models).
     #[arg(long)]
     json: bool,
+}
+
+/// Parses `START..END` or `START..` into a half-open range.
+pub fn parse_range(text: &str) -> Result<std::ops::Range<usize>> {
+    let (a, b) = text
+        .split_once("..")
+        .with_context(|| format!("--range '{text}' must be START..END or START.."))?;
+    let start = a
+        .trim()
+        .parse()
+        .with_context(|| format!("--range '{text}': start"))?;
+    let end = if b.trim().is_empty() {
+        usize::MAX
+    } else {
+        b.trim()
+            .parse()
+            .with_context(|| format!("--range '{text}': end"))?
+    };
+    if end <= start {
+        bail!("--range '{text}' is empty");
+    }
+    Ok(start..end)
 }
 
 fn raw(size: &str) -> Result<RawDescriptor> {
@@ -102,8 +128,26 @@ pub fn run(args: Args) -> Result<()> {
     if models.is_empty() {
         bail!("no model given");
     }
-    let db = load_images(&args.database)?;
-    let q = load_images(&args.queries)?;
+    let mut db = load_images(&args.database)?;
+    let mut q = load_images(&args.queries)?;
+    if let Some(text) = &args.range {
+        let r = parse_range(text)?;
+        let cut = |v: &mut Vec<_>, dir: &std::path::Path| -> Result<()> {
+            if r.start >= v.len() {
+                bail!(
+                    "--range {text}: {} has only {} images",
+                    dir.display(),
+                    v.len()
+                );
+            }
+            let end = r.end.min(v.len());
+            v.truncate(end);
+            v.drain(..r.start);
+            Ok(())
+        };
+        cut(&mut db, &args.database)?;
+        cut(&mut q, &args.queries)?;
+    }
     let mut reports: Vec<RecallReport> = Vec::new();
     for m in &models {
         reports.push(evaluate_recall(m.as_ref(), &db, &q, args.tolerance)?);
@@ -117,12 +161,15 @@ pub fn run(args: Args) -> Result<()> {
         println!("{text}");
     } else {
         println!(
-            "database {} ({} images), queries {} ({} images), tolerance +-{}",
+            "database {} ({} images), queries {} ({} images), tolerance +-{}{}",
             args.database.display(),
             db.len(),
             args.queries.display(),
             q.len(),
-            args.tolerance
+            args.tolerance,
+            args.range
+                .as_ref()
+                .map_or(String::new(), |r| format!(", files {r}"))
         );
         println!(
             "{:<10} {:>9} {:>9} {:>10} {:>12}",

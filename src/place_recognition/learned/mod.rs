@@ -29,7 +29,8 @@ pub use nets::{
 };
 pub use params::seeded_var_builder;
 pub use train::{
-    KdMode, PlaceBank, PlaceBatch, PlaceSource, StepLosses, StudentTrainer, TeacherSet, TrainParams,
+    KdMode, MixedSource, PlaceBank, PlaceBatch, PlaceSource, StepLosses, StudentTrainer,
+    TeacherSet, TrainParams,
 };
 
 use super::{Describer, PlaceError};

@@ -80,6 +80,9 @@ pub struct RunOptions {
     pub eval_every: usize,
     /// Continue from the run's checkpoint if there is one.
     pub resume: bool,
+    /// Student runs: start from these student weights (fine-tuning) unless resuming from a
+    /// checkpoint.
+    pub init: Option<PathBuf>,
 }
 
 fn io(path: &Path, e: std::io::Error) -> PlaceError {
@@ -259,6 +262,9 @@ pub fn train_student(
         teachers.len()
     };
     let mut st = StudentTrainer::new(cfg, teacher_cfg, n_teachers.max(1), mode, p.seed)?;
+    if let Some(init) = &opts.init {
+        st.init_from(init)?;
+    }
     let mut run = Run::open(name, opts, &mut st.varmap)?;
     let mut opt = optimizer(&st.varmap, p)?;
     let q_step = quantizer_step(p.hwgq_bits);

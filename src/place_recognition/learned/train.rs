@@ -20,6 +20,7 @@ use super::distill::{
 };
 use super::nets::{NetOutput, VprNet, VprNetConfig};
 use super::params::seeded_var_builder;
+use crate::input::FrameImage;
 use crate::place_recognition::PlaceError;
 use candle_core::{DType, Device, Module, Tensor, Var};
 use candle_nn::{AdamW, Optimizer, ParamsAdamW, VarMap};
@@ -50,6 +51,12 @@ pub trait PlaceSource {
     fn batch(&mut self, places: usize, rng: &mut ChaCha8Rng) -> Result<PlaceBatch, PlaceError>;
 }
 
+impl<T: PlaceSource + ?Sized> PlaceSource for &mut T {
+    fn batch(&mut self, places: usize, rng: &mut ChaCha8Rng) -> Result<PlaceBatch, PlaceError> {
+        (**self).batch(places, rng)
+    }
+}
+
 /// An in-memory bank of places, each seen under several conditions from one pose.
 #[derive(Clone, Debug)]
 pub struct PlaceBank {
@@ -57,6 +64,13 @@ pub struct PlaceBank {
     width: usize,
     /// Random photometric changes of the hard view (gamma, channel gains, noise).
     pub augment: bool,
+    /// Random translation of the hard view by up to this many pixels in x and in y (edge
+    /// pixels repeated): real traversals are never pixel-aligned.
+    pub max_shift: usize,
+    /// Places whose indices differ by at most this are never drawn into one batch (0: any).
+    /// For real traversals, where neighbouring frames show nearly the same view and would be
+    /// false negatives of each other.
+    pub exclusion: usize,
     /// `images[p][c]`: place `p`, condition `c` (0 = the well-lit one), CHW `f32` in `[0, 1]`.
     images: Vec<Vec<Vec<f32>>>,
 }
@@ -68,6 +82,8 @@ impl PlaceBank {
             height,
             width,
             augment: true,
+            max_shift: 0,
+            exclusion: 0,
             images: Vec::new(),
         }
     }
@@ -106,6 +122,32 @@ impl PlaceBank {
         Ok(())
     }
 
+    /// A bank of the aligned pairs `(database[i], queries[i])` (two traversals of one route,
+    /// same index = same place, as `flowloop vpr-eval` reads them): the database image is the
+    /// well-lit view, the query the hard one.
+    ///
+    /// # Errors
+    /// [`PlaceError::Params`] if the two lists differ in length or are empty.
+    pub fn from_aligned(
+        database: &[FrameImage],
+        queries: &[FrameImage],
+        height: usize,
+        width: usize,
+    ) -> Result<Self, PlaceError> {
+        if database.len() != queries.len() || database.is_empty() {
+            return Err(PlaceError::Params(format!(
+                "aligned pairs need as many database as query images ({} vs {}), at least one",
+                database.len(),
+                queries.len()
+            )));
+        }
+        let mut bank = Self::new(height, width);
+        for (d, q) in database.iter().zip(queries) {
+            bank.push(&[d.to_rgb(), q.to_rgb()])?;
+        }
+        Ok(bank)
+    }
+
     /// Number of places.
     pub fn len(&self) -> usize {
         self.images.len()
@@ -126,7 +168,11 @@ impl PlaceSource for PlaceBank {
                 "batch of {places} places from a bank of {n}"
             )));
         }
-        let idx = rand::seq::index::sample(rng, n, places).into_vec();
+        let idx = if self.exclusion == 0 {
+            rand::seq::index::sample(rng, n, places).into_vec()
+        } else {
+            sample_apart(n, places, self.exclusion, rng)?
+        };
         let (h, w) = (self.height, self.width);
         let mut easy = Vec::with_capacity(places * 3 * h * w);
         let mut hard = Vec::with_capacity(places * 3 * h * w);
@@ -134,10 +180,16 @@ impl PlaceSource for PlaceBank {
             let views = &self.images[p];
             easy.extend_from_slice(&views[0]);
             let c = rng.random_range(1..views.len());
+            let start = hard.len();
             if self.augment {
                 augment(&views[c], h * w, rng, &mut hard);
             } else {
                 hard.extend_from_slice(&views[c]);
+            }
+            if self.max_shift > 0 {
+                let s = self.max_shift as i64;
+                let (dx, dy) = (rng.random_range(-s..=s), rng.random_range(-s..=s));
+                shift(&mut hard[start..], h, w, dx, dy);
             }
         }
         let dev = Device::Cpu;
@@ -145,6 +197,86 @@ impl PlaceSource for PlaceBank {
             easy: Tensor::from_vec(easy, (places, 3, h, w), &dev).map_err(net_err)?,
             hard: Tensor::from_vec(hard, (places, 3, h, w), &dev).map_err(net_err)?,
         })
+    }
+}
+
+/// Batches drawn from two sources: a share of each batch from `secondary` (e.g. real image
+/// pairs, see [`PlaceBank::from_aligned`]), the rest from `primary` (e.g. synthetic renders).
+/// Places of the two sources are disjoint, so every place of a batch is still distinct.
+pub struct MixedSource<'a> {
+    /// The source of the larger part of each batch.
+    pub primary: &'a mut dyn PlaceSource,
+    /// The other source.
+    pub secondary: &'a mut dyn PlaceSource,
+    /// Fraction of each batch from `secondary`, in `[0, 1]`.
+    pub share: f64,
+}
+
+impl PlaceSource for MixedSource<'_> {
+    fn batch(&mut self, places: usize, rng: &mut ChaCha8Rng) -> Result<PlaceBatch, PlaceError> {
+        if !(0.0..=1.0).contains(&self.share) {
+            return Err(PlaceError::Params(format!(
+                "share of the second source {} is not in [0, 1]",
+                self.share
+            )));
+        }
+        let k = ((places as f64) * self.share).round() as usize;
+        if k == 0 {
+            return self.primary.batch(places, rng);
+        }
+        if k == places {
+            return self.secondary.batch(places, rng);
+        }
+        let a = self.primary.batch(places - k, rng)?;
+        let b = self.secondary.batch(k, rng)?;
+        Ok(PlaceBatch {
+            easy: Tensor::cat(&[&a.easy, &b.easy], 0).map_err(net_err)?,
+            hard: Tensor::cat(&[&a.hard, &b.hard], 0).map_err(net_err)?,
+        })
+    }
+}
+
+/// `k` distinct indices below `n`, no two within `gap` of each other (random order): greedy
+/// random draws among the still-allowed indices, restarted when a draw runs out of them.
+fn sample_apart(
+    n: usize,
+    k: usize,
+    gap: usize,
+    rng: &mut ChaCha8Rng,
+) -> Result<Vec<usize>, PlaceError> {
+    use rand::Rng;
+    for _ in 0..200 {
+        let mut free: Vec<usize> = (0..n).collect();
+        let mut out = Vec::with_capacity(k);
+        while out.len() < k && !free.is_empty() {
+            let i = free[rng.random_range(0..free.len())];
+            out.push(i);
+            free.retain(|&j| j.abs_diff(i) > gap);
+        }
+        if out.len() == k {
+            return Ok(out);
+        }
+    }
+    Err(PlaceError::Params(format!(
+        "cannot draw {k} places at least {} apart from a bank of {n}",
+        gap + 1
+    )))
+}
+
+/// Translates a CHW image in place by `(dx, dy)` pixels, repeating the edge pixels.
+fn shift(chw: &mut [f32], h: usize, w: usize, dx: i64, dy: i64) {
+    if dx == 0 && dy == 0 {
+        return;
+    }
+    let src = chw.to_vec();
+    let clamp = |v: i64, n: usize| v.clamp(0, n as i64 - 1) as usize;
+    for (plane_out, plane_in) in chw.chunks_mut(h * w).zip(src.chunks(h * w)) {
+        for y in 0..h {
+            let sy = clamp(y as i64 - dy, h);
+            for x in 0..w {
+                plane_out[y * w + x] = plane_in[sy * w + clamp(x as i64 - dx, w)];
+            }
+        }
     }
 }
 
@@ -441,6 +573,38 @@ impl StudentTrainer {
             mode,
             step: 0.0,
         })
+    }
+
+    /// Starts from the student weights of `path` (a file written for prefix `student`, such as
+    /// a shipped `student.safetensors`) instead of the random initialisation: fine-tuning. The
+    /// KD adapters and importance factors keep their fresh values.
+    ///
+    /// # Errors
+    /// [`PlaceError::Network`] naming the file and tensor if a student parameter is missing or
+    /// mis-shaped, [`PlaceError::Format`] if the file cannot be read.
+    pub fn init_from(&self, path: &std::path::Path) -> Result<(), PlaceError> {
+        let file = candle_core::safetensors::load(path, &Device::Cpu)
+            .map_err(|e| PlaceError::Network(format!("{}: {e}", path.display())))?;
+        let data = self
+            .varmap
+            .data()
+            .lock()
+            .map_err(|_| PlaceError::Network("variable map poisoned".into()))?;
+        for (name, var) in data.iter().filter(|(n, _)| n.starts_with("student.")) {
+            let t = file.get(name).ok_or_else(|| {
+                PlaceError::Network(format!("{}: no tensor '{name}'", path.display()))
+            })?;
+            if t.dims() != var.dims() {
+                return Err(PlaceError::Network(format!(
+                    "{}: tensor '{name}' has shape {:?}, the student needs {:?}",
+                    path.display(),
+                    t.dims(),
+                    var.dims()
+                )));
+            }
+            var.set(t).map_err(net_err)?;
+        }
+        Ok(())
     }
 
     /// The KD mode.
