@@ -50,6 +50,52 @@ fn constant_net(cfg: &ModelConfig, dev: &Device) -> DualTaskNet {
     DualTaskNet::new(vb, cfg).expect("build")
 }
 
+type Setup = (usize, DualTaskNet, Tensor, Tensor, Tensor);
+
+/// A constant-weight network of `preset` and two random `h x w` frames with their intrinsics.
+fn setup(preset: &str, h: usize, w: usize) -> Setup {
+    let dev = Device::Cpu;
+    let cfg = ModelConfig::preset(preset).expect("preset");
+    let net = constant_net(&cfg, &dev);
+    let img0 = Tensor::randn(0f32, 0.5, (1, 3, h, w), &dev).expect("randn");
+    let img1 = Tensor::randn(0f32, 0.5, (1, 3, h, w), &dev).expect("randn");
+    let k = flowloop::geometry::PinholeIntrinsics::new(
+        w as f64 / 2.0,
+        w as f64 / 2.0,
+        w as f64 / 2.0,
+        h as f64 / 2.0,
+        w as u32,
+        h as u32,
+    )
+    .expect("camera");
+    let intr = net.intrinsics_input(&[k], h, w, &dev).expect("intrinsics");
+    (cfg.flow.decoder.iters, net, img0, img1, intr)
+}
+
+/// Times the slow `paper` cases with a plain loop (one warm-up, median of `reps`).
+fn time_paper(reps: usize) {
+    for (preset, h, w) in CASES {
+        if preset != "paper" {
+            continue;
+        }
+        let (iters, net, img0, img1, intr) = setup(preset, h, w);
+        let pair = time_it(reps, || {
+            let _ = net
+                .forward(&img0, &img1, &intr, iters, false)
+                .expect("forward");
+        });
+        record(&format!("{preset}_{w}x{h} pair"), pair);
+        let e0 = net.flow_net().encode(&img0).expect("encode");
+        let stream = time_it(reps, || {
+            let e1 = net.flow_net().encode(&img1).expect("encode");
+            let _ = net
+                .forward_encoded(&e0, &e1, &intr, iters, false)
+                .expect("forward");
+        });
+        record(&format!("{preset}_{w}x{h} stream"), stream);
+    }
+}
+
 const CASES: [(&str, usize, usize); 4] = [
     ("tiny", 320, 320),
     ("tiny", 192, 640),
@@ -82,28 +128,16 @@ fn bench(c: &mut Criterion) {
     g.sample_size(10).measurement_time(Duration::from_secs(10));
     for (preset, h, w) in CASES {
         let name = format!("{preset}_{w}x{h}");
+        if preset == "paper" {
+            // Seconds per pair: timed below with a plain loop (criterion's minimum of ten
+            // samples would take minutes).
+            continue;
+        }
         // Set-up inside the closures: criterion only calls those its filter selects.
-        let setup = move || {
-            let dev = Device::Cpu;
-            let cfg = ModelConfig::preset(preset).expect("preset");
-            let net = constant_net(&cfg, &dev);
-            let img0 = Tensor::randn(0f32, 0.5, (1, 3, h, w), &dev).expect("randn");
-            let img1 = Tensor::randn(0f32, 0.5, (1, 3, h, w), &dev).expect("randn");
-            let k = flowloop::geometry::PinholeIntrinsics::new(
-                w as f64 / 2.0,
-                w as f64 / 2.0,
-                w as f64 / 2.0,
-                h as f64 / 2.0,
-                w as u32,
-                h as u32,
-            )
-            .expect("camera");
-            let intr = net.intrinsics_input(&[k], h, w, &dev).expect("intrinsics");
-            (cfg.flow.decoder.iters, net, img0, img1, intr)
-        };
+        let make = move || setup(preset, h, w);
         let key = format!("{name} pair");
         g.bench_function(format!("{name}_pair"), |bb| {
-            let (iters, net, img0, img1, intr) = setup();
+            let (iters, net, img0, img1, intr) = make();
             bb.iter_custom(|n| {
                 let t = Instant::now();
                 for _ in 0..n {
@@ -118,7 +152,7 @@ fn bench(c: &mut Criterion) {
         });
         let key = format!("{name} stream");
         g.bench_function(format!("{name}_stream"), |bb| {
-            let (iters, net, img0, img1, intr) = setup();
+            let (iters, net, img0, img1, intr) = make();
             let e0 = net.flow_net().encode(&img0).expect("encode");
             bb.iter_custom(|n| {
                 let t = Instant::now();
@@ -135,6 +169,9 @@ fn bench(c: &mut Criterion) {
         });
     }
     g.finish();
+    if std::env::var("FLOWLOOP_BENCH_PRESET").map_or(true, |p| p == "paper") {
+        time_paper(2);
+    }
 
     let peak = TIMES.with(|t| {
         t.borrow()
@@ -202,7 +239,6 @@ fn stage_breakdown() {
         "\nstage breakdown (median ms): {:<6} {:>8} {:>8} {:>10} {:>9} {:>6} {:>7}",
         "preset", "WxH", "encode", "corr+cost", "per-iter", "iters", "heads"
     );
-    let dev = Device::Cpu;
     let only = std::env::var("FLOWLOOP_BENCH_PRESET").ok();
     for (preset, h, w) in CASES {
         if only.as_deref().is_some_and(|o| o != preset) {
@@ -210,20 +246,7 @@ fn stage_breakdown() {
         }
         let cfg = ModelConfig::preset(preset).expect("preset");
         let reps = if preset == "tiny" { 7 } else { 2 };
-        let net = constant_net(&cfg, &dev);
-        let img0 = Tensor::randn(0f32, 0.5, (1, 3, h, w), &dev).expect("randn");
-        let img1 = Tensor::randn(0f32, 0.5, (1, 3, h, w), &dev).expect("randn");
-        let k = flowloop::geometry::PinholeIntrinsics::new(
-            w as f64 / 2.0,
-            w as f64 / 2.0,
-            w as f64 / 2.0,
-            h as f64 / 2.0,
-            w as u32,
-            h as u32,
-        )
-        .expect("camera");
-        let intr = net.intrinsics_input(&[k], h, w, &dev).expect("intrinsics");
-        let iters = cfg.flow.decoder.iters;
+        let (iters, net, img0, img1, intr) = setup(preset, h, w);
         let fnet = net.flow_net();
         let e0 = fnet.encode(&img0).expect("encode");
         let e1 = fnet.encode(&img1).expect("encode");

@@ -1040,6 +1040,29 @@ mod learned {
         );
     }
 
+    /// The shipped student (fine-tuned on Nordland files 250..499) against the raw thumbnail on
+    /// the held-out files 0..249, summer database, winter queries, tolerance 1. Measured: student
+    /// R@1 0.344 / R@5 0.572, raw 0.276 / 0.464 (README, `weights/vpr/provenance.json`).
+    #[test]
+    fn shipped_student_beats_the_raw_baseline_on_held_out_nordland() {
+        use flowloop::place_recognition::learned::default_weights_dir;
+        use flowloop::place_recognition::{RawDescriptor, evaluate_recall, load_images};
+        let root = crate::common::shared_data("vpr/nordland-64x32");
+        let mut db = load_images(&root.join("summer")).expect("summer");
+        let mut q = load_images(&root.join("winter")).expect("winter");
+        db.truncate(250);
+        q.truncate(250);
+        let student =
+            LearnedDescriber::load_student(&default_weights_dir().join("student.safetensors"))
+                .expect("shipped student");
+        let s = evaluate_recall(&student, &db, &q, 1).expect("student");
+        let r = evaluate_recall(&RawDescriptor::default(), &db, &q, 1).expect("raw");
+        assert!((r.recall_at_1 - 0.276).abs() < 0.0045, "{r:?}");
+        assert!((s.recall_at_1 - 0.344).abs() < 0.0125, "{s:?}");
+        assert!(s.recall_at_1 > r.recall_at_1 + 0.04, "{s:?} vs {r:?}");
+        assert!(s.recall_at_5 > r.recall_at_5 + 0.06, "{s:?} vs {r:?}");
+    }
+
     #[test]
     fn weights_round_trip_gives_identical_descriptors() {
         let t = TeacherSet::new(&tiny_teacher(), 2, 9).expect("teachers");

@@ -201,6 +201,17 @@ impl LatentCostEncoder {
 
     /// `cost` is `[B*h*w, 1, h, w]`; returns the memory `[B*h*w, K, D]`.
     pub(crate) fn forward(&self, cost: &Tensor, b: usize, h: usize, w: usize) -> Result<Tensor> {
+        let z = self.per_pixel(cost)?;
+        let mut m = z.clone();
+        for layer in &self.layers {
+            m = layer.forward(&m, b, h, w)?;
+        }
+        if self.layers.is_empty() { Ok(m) } else { m + z }
+    }
+
+    /// Patch embedding, LSA over the patches and the latent summary of `[N, 1, h, w]` cost
+    /// maps: `[N, K, D]`.
+    fn per_pixel(&self, cost: &Tensor) -> Result<Tensor> {
         let (tokens, ph, pw) = self.embed.forward(cost)?;
         let tokens = self.patch_block.forward(&tokens, ph, pw)?;
         let n = tokens.dim(0)?;
@@ -214,12 +225,7 @@ impl LatentCostEncoder {
             .cross
             .keys_values(&self.norm_kv.forward(&tokens)?, ph, pw)?;
         let z = (&q + self.cross.attend(&self.norm_q.forward(&q)?, &kk, &vv)?)?;
-        let z = (&z + self.mlp.forward(&self.norm_mlp.forward(&z)?)?)?;
-        let mut m = z.clone();
-        for layer in &self.layers {
-            m = layer.forward(&m, b, h, w)?;
-        }
-        if self.layers.is_empty() { Ok(m) } else { m + z }
+        &z + self.mlp.forward(&self.norm_mlp.forward(&z)?)?
     }
 }
 

@@ -216,7 +216,8 @@ impl Module for Conv {
         let s = self.stride.max(1);
         let (ph, pw) = self.pad;
         let wm = self.weight.reshape((c_out, c_in * kh * kw))?;
-        if (ph, pw) == (0, 0) && (kh, kw) == (s, s) && h % kh == 0 && w % kw == 0 {
+        // (A 1x1 convolution is a plain product below, without the two transposes.)
+        if s > 1 && (ph, pw) == (0, 0) && (kh, kw) == (s, s) && h % kh == 0 && w % kw == 0 {
             let (oh, ow) = (h / kh, w / kw);
             let p = x
                 .reshape(vec![b, c_in, oh, kh, ow, kw])?
@@ -242,6 +243,9 @@ impl Module for Conv {
         }
         let oh = (hp - kh) / s + 1;
         let ow = (wp - kw) / s + 1;
+        if s == 1 && (kh, kw) != (1, 1) {
+            return self.shifted_products(x, (oh, ow));
+        }
         let cols = if (kh, kw, s, ph, pw) == (1, 1, 1, 0, 0) {
             x.reshape((b, c_in, h * w))?
         } else {
@@ -274,6 +278,45 @@ impl Module for Conv {
             None => y,
         };
         y.reshape((b, c_out, oh, ow))
+    }
+}
+
+impl Conv {
+    /// Stride-1 convolution without im2col: on the zero-padded input flattened per channel
+    /// (`[B, C_in, Hp Wp]`), the inputs of kernel tap `(dy, dx)` for all outputs `(y, x)`,
+    /// `x < Wp`, are the contiguous run starting at `dy Wp + dx`. Each tap is one product of
+    /// the `[C_out, C_in]` tap weights with that strided view (no copy); the `Wp - W_out`
+    /// wrapped-around columns are cropped at the end.
+    fn shifted_products(&self, x: &Tensor, (oh, ow): (usize, usize)) -> Result<Tensor> {
+        let (c_out, c_in, kh, kw) = self.weight.dims4()?;
+        let (b, _, h, w) = x.dims4()?;
+        let (ph, pw) = self.pad;
+        // One extra zero row keeps the last tap's run inside the buffer.
+        let xp = x.pad_with_zeros(2, ph, ph + 1)?.pad_with_zeros(3, pw, pw)?;
+        let (rows, wp) = (h + 2 * ph + 1, w + 2 * pw);
+        let flat = xp.reshape((b, c_in, rows * wp))?;
+        let taps = self.weight.permute((2, 3, 0, 1))?.contiguous()?;
+        let len = oh * wp;
+        let mut acc: Option<Tensor> = None;
+        for dy in 0..kh {
+            for dx in 0..kw {
+                let wk = taps.get(dy)?.get(dx)?; // [C_out, C_in]
+                let xs = flat.narrow(2, dy * wp + dx, len)?;
+                let y = wk.broadcast_left(b)?.matmul(&xs)?;
+                acc = Some(match acc {
+                    None => y,
+                    Some(a) => (a + y)?,
+                });
+            }
+        }
+        let Some(y) = acc else {
+            candle_core::bail!("convolution with an empty kernel");
+        };
+        let y = y.reshape((b, c_out, oh, wp))?.narrow(3, 0, ow)?;
+        match &self.bias {
+            Some(bias) => y.broadcast_add(&bias.reshape((1, c_out, 1, 1))?),
+            None => y.contiguous(),
+        }
     }
 }
 
