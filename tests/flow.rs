@@ -200,13 +200,16 @@ fn model_output_shapes() {
 fn flow_net_alone_builds_from_its_config() {
     let dev = Device::Cpu;
     let store = ParamStore::new(1, &dev);
-    let net = FlowNet::new(store.var_builder(), &FlowConfig::tiny()).unwrap();
+    let cfg = FlowConfig::tiny();
+    let net = FlowNet::new(store.var_builder(), &cfg).unwrap();
     let b = batch();
     let (out, e0, _) = net
         .forward(&images(&b, 0), &images(&b, 1), 2, false)
         .unwrap();
     assert_eq!(out.predictions.len(), 1);
-    assert_eq!(e0.context.unwrap().dims(), &[2, 48, 8, 12]);
+    // Context = decoder hidden state + decoder input, at 1/8 resolution.
+    let ctx = cfg.decoder.hidden_dim + cfg.decoder.input_dim;
+    assert_eq!(e0.context.unwrap().dims(), &[2, ctx, 8, 12]);
     assert!(
         net.encode(&Tensor::zeros((1, 3, 20, 16), candle_core::DType::F32, &dev).unwrap())
             .is_err()
@@ -455,13 +458,14 @@ fn learned_odometry_on_three_kitti_frames_is_finite_and_within_measured_bounds()
                 e.parallax_px,
                 e.inliers
             );
-            // Bounds measured with the shipped weights (step 750) plus margin: head 0.27 / 0.26
-            // deg and 11.6 / 11.3 deg; flow + 5-point 0.90 / 1.02 deg and 60 / 53 deg. These
-            // weak weights do no better than "no rotation, straight ahead" (the KITTI ground
-            // truth of these frames): see weights/tiny.provenance.md.
+            // Bounds measured with the shipped weights (2,400 steps) plus margin: head 0.13 /
+            // 0.13 deg and 5.6 / 3.9 deg; flow + 5-point 2.19 / 1.76 deg and 82.5 / 82.3 deg.
+            // These weak weights do no better than "no rotation, straight ahead" (the KITTI
+            // ground truth of these frames), and their flow gives a 5-point translation about
+            // perpendicular to the true one: see weights/tiny.provenance.md.
             let (max_rot, max_dir) = match source {
                 PoseSource::Head => (1.0, 25.0),
-                PoseSource::FlowEssential => (3.0, 85.0),
+                PoseSource::FlowEssential => (4.0, 100.0),
             };
             assert!(
                 rot_err < max_rot,

@@ -372,7 +372,8 @@ mod tests {
         let enc = TwinsEncoder::new(ps.var_builder(), &cfg.encoder.stages, cfg.activation).unwrap();
         let x = Tensor::randn(0f32, 1.0, (2, 3, 48, 40), &dev).unwrap();
         let y = enc.forward(&x).unwrap();
-        assert_eq!(y.dims(), &[2, 64, 6, 5]);
+        let last = cfg.encoder.stages[cfg.encoder.stages.len() - 1].dim;
+        assert_eq!(y.dims(), &[2, last, 6, 5]);
         assert_eq!(y.dtype(), DType::F32);
     }
 
