@@ -1064,6 +1064,46 @@ mod learned {
     }
 
     #[test]
+    fn triple_head_descriptors_are_unit_vectors_of_the_configured_size() {
+        use flowloop::place_recognition::learned::TripleHeadDescriber;
+        let d = TripleHeadDescriber::shipped().expect("embedded weights");
+        let imgs: Vec<FrameImage> = (0..3u32)
+            .map(|k| {
+                FrameImage::Rgb(image::RgbImage::from_fn(64, 32, move |x, y| {
+                    image::Rgb([
+                        (x * 3 + k * 40) as u8,
+                        (y * 5) as u8,
+                        ((x + y + k) % 255) as u8,
+                    ])
+                }))
+            })
+            .collect();
+        let v = d.describe_batch(&imgs).expect("describe");
+        assert_eq!(v.len(), 3);
+        for x in &v {
+            assert_eq!(x.len(), d.dim());
+            let n: f32 = x.iter().map(|a| a * a).sum::<f32>().sqrt();
+            assert!((n - 1.0).abs() < 1e-4, "{n}");
+        }
+        // One image alone gives the same descriptor as in the batch.
+        let one = d.describe(&imgs[1]).expect("one");
+        let diff = one
+            .iter()
+            .zip(&v[1])
+            .map(|(a, b)| (a - b).abs())
+            .fold(0.0, f32::max);
+        assert!(diff < 1e-5, "{diff}");
+        let net = flowloop::heads::DualTaskNet::from_safetensors_bytes(
+            flowloop::odometry::TINY_WEIGHTS,
+            std::path::Path::new("tiny"),
+            None,
+            &Device::Cpu,
+        )
+        .expect("net");
+        assert!(TripleHeadDescriber::new(net, 100, 96).is_err());
+    }
+
+    #[test]
     fn weights_round_trip_gives_identical_descriptors() {
         let t = TeacherSet::new(&tiny_teacher(), 2, 9).expect("teachers");
         let dir = crate::common::tempdir();

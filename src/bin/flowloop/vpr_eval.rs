@@ -19,7 +19,8 @@ pub struct Args {
     #[arg(long, default_value_t = 1)]
     tolerance: usize,
     /// Models, comma-separated: `student`, `student-NAME` (an ablation's weights), `teacher`
-    /// (every teacher), `teacherN`, `raw`.
+    /// (every teacher), `teacherN`, `raw`, `triple` (the triple head's descriptor on the shared
+    /// flow backbone, shipped `tiny` weights).
     #[arg(long, default_value = "student")]
     model: String,
     /// Folder with `student.safetensors` and `teachers.safetensors` (default: the shipped
@@ -81,9 +82,16 @@ fn learned(name: &str, weights: &Option<PathBuf>) -> Result<Vec<Box<dyn Describe
         s if s == "student" || s.starts_with("student-") => {
             (student_file.as_str(), Some("student"))
         }
+        "triple" => {
+            return Ok(vec![Box::new(
+                flowloop::place_recognition::learned::TripleHeadDescriber::shipped()?,
+            )]);
+        }
         "teacher" => ("teachers.safetensors", None),
         t if t.starts_with("teacher") => ("teachers.safetensors", Some(t)),
-        other => bail!("unknown model '{other}' (student, student-NAME, teacher, teacherN, raw)"),
+        other => {
+            bail!("unknown model '{other}' (student, student-NAME, teacher, teacherN, triple, raw)")
+        }
     };
     let path = dir.join(file);
     let (_, nets) = load_networks(&path)?;

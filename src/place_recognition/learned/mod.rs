@@ -209,3 +209,90 @@ impl Describer for LearnedDescriber {
         Ok(out)
     }
 }
+
+/// The triple head's place descriptor (paper A's MixVPR branch on the shared flow backbone) as a
+/// [`Describer`]: images are resized to `width x height` (multiples of 8), mapped to `[-1, 1]`
+/// and run through the backbone's feature path and the mixer. The pipeline's alternative to the
+/// separate distilled student.
+#[derive(Clone, Debug)]
+pub struct TripleHeadDescriber {
+    net: crate::heads::DualTaskNet,
+    width: u32,
+    height: u32,
+}
+
+impl TripleHeadDescriber {
+    /// Wraps `net` at the network input size `width x height`.
+    ///
+    /// # Errors
+    /// [`PlaceError::Params`] if a side is zero or not a multiple of 8.
+    pub fn new(
+        net: crate::heads::DualTaskNet,
+        width: u32,
+        height: u32,
+    ) -> Result<Self, PlaceError> {
+        if width == 0 || height == 0 || !width.is_multiple_of(8) || !height.is_multiple_of(8) {
+            return Err(PlaceError::Params(format!(
+                "triple-head input {width}x{height}: sides must be positive multiples of 8"
+            )));
+        }
+        Ok(Self { net, width, height })
+    }
+
+    /// The embedded `tiny` weights ([`crate::odometry::TINY_WEIGHTS`]) at 128 x 96, the size of
+    /// their place-recognition training batches.
+    ///
+    /// # Errors
+    /// [`PlaceError::Network`] if the embedded weights do not load.
+    pub fn shipped() -> Result<Self, PlaceError> {
+        let net = crate::heads::DualTaskNet::from_safetensors_bytes(
+            crate::odometry::TINY_WEIGHTS,
+            Path::new("<embedded weights/tiny.safetensors>"),
+            None,
+            &Device::Cpu,
+        )
+        .map_err(|e| PlaceError::Network(e.to_string()))?;
+        Self::new(net, 128, 96)
+    }
+}
+
+impl Describer for TripleHeadDescriber {
+    fn name(&self) -> &str {
+        "triple"
+    }
+
+    fn dim(&self) -> usize {
+        self.net.config().heads.descriptor_dim()
+    }
+
+    fn describe(&self, image: &FrameImage) -> Result<Vec<f32>, PlaceError> {
+        self.describe_batch(std::slice::from_ref(image))?
+            .into_iter()
+            .next()
+            .ok_or_else(|| PlaceError::Network("empty network output".into()))
+    }
+
+    fn describe_batch(&self, images: &[FrameImage]) -> Result<Vec<Vec<f32>>, PlaceError> {
+        let err = |e: candle_core::Error| PlaceError::Network(e.to_string());
+        let mut out = Vec::with_capacity(images.len());
+        for chunk in images.chunks(32) {
+            let tensors = chunk
+                .iter()
+                .map(|img| {
+                    let rgb = image::imageops::resize(
+                        &img.to_rgb(),
+                        self.width,
+                        self.height,
+                        image::imageops::FilterType::Triangle,
+                    );
+                    crate::heads::frame_to_tensor(&rgb, &Device::Cpu)
+                })
+                .collect::<candle_core::Result<Vec<_>>>()
+                .map_err(err)?;
+            let batch = Tensor::stack(&tensors, 0).map_err(err)?;
+            let d = self.net.descriptors(&batch).map_err(err)?;
+            out.extend(d.to_vec2::<f32>().map_err(err)?);
+        }
+        Ok(out)
+    }
+}
