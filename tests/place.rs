@@ -1008,24 +1008,19 @@ mod learned {
         let b = StudentTrainer::new(&tiny_student(), &t, 1, KdMode::Full, 2).expect("b");
         let x = images(2, 4);
         let da = a.net.forward(&x).unwrap().descriptor;
-        let before = (&da - b.net.forward(&x).unwrap().descriptor)
-            .unwrap()
-            .abs()
-            .unwrap()
-            .max_all()
-            .unwrap()
-            .to_scalar::<f32>()
-            .unwrap();
+        let max_diff = |n: &VprNet| {
+            let d = (&da - n.forward(&x).unwrap().descriptor).unwrap();
+            d.abs()
+                .unwrap()
+                .max_all()
+                .unwrap()
+                .to_scalar::<f32>()
+                .unwrap()
+        };
+        let before = max_diff(&b.net);
         assert!(before > 1e-3, "two seeds should differ: {before}");
         b.init_from(&path).expect("init");
-        let after = (&da - b.net.forward(&x).unwrap().descriptor)
-            .unwrap()
-            .abs()
-            .unwrap()
-            .max_all()
-            .unwrap()
-            .to_scalar::<f32>()
-            .unwrap();
+        let after = max_diff(&b.net);
         assert!(after < 1e-6, "{after}");
         // Weights of another architecture: the error names the file and the tensor.
         let other = VprNetConfig {
