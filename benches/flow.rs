@@ -8,8 +8,10 @@
 //! `preset size mode ms/pair pairs/s GFLOP/pair GFLOP/s %peak`. "pair" runs both encoders;
 //! "stream" reuses the previous frame's encoding (one encoder pass per pair, as in a video).
 //! A stage breakdown follows (encoder, correlation + latent cost encoder, one decoder
-//! iteration, triple head); `FLOWLOOP_BENCH_PRESET=tiny` limits it to one preset, and a
-//! criterion filter that matches nothing (e.g. `-- none`) skips the criterion part.
+//! iteration, triple head), then the `tiny` throughput with one streamed pair in flight per core
+//! (two OS threads; run with `RAYON_NUM_THREADS=1` so candle's own operations stay on their
+//! thread). `FLOWLOOP_BENCH_PRESET=tiny` limits these to one preset, and a criterion filter that
+//! matches nothing (e.g. `-- none`) skips the criterion part.
 
 #![allow(clippy::expect_used, clippy::unwrap_used)]
 
@@ -295,8 +297,47 @@ fn stage_breakdown() {
     }
 }
 
+/// Throughput with one streamed pair in flight per core: two OS threads, each encoding its next
+/// frame and running the flow + heads on a shared network (the way a pipeline would overlap
+/// consecutive pairs), against one thread doing the same pairs, in the same run.
+fn two_in_flight() {
+    let only = std::env::var("FLOWLOOP_BENCH_PRESET").ok();
+    if only.as_deref().is_some_and(|o| o != "tiny") {
+        return;
+    }
+    println!("\npairs in flight (tiny, streamed pairs/s): size, 1 thread, 2 threads, ratio");
+    for (preset, h, w) in CASES {
+        if preset != "tiny" {
+            continue;
+        }
+        let (iters, net, img0, img1, intr) = setup(preset, h, w);
+        let e0 = net.flow_net().encode(&img0).expect("encode");
+        let run = |n: usize| {
+            for _ in 0..n {
+                let e1 = net.flow_net().encode(&img1).expect("encode");
+                let _ = net
+                    .forward_encoded(&e0, &e1, &intr, iters, false)
+                    .expect("forward");
+            }
+        };
+        let n = 20;
+        run(2);
+        let t = Instant::now();
+        run(2 * n);
+        let one = (2 * n) as f64 / t.elapsed().as_secs_f64();
+        let t = Instant::now();
+        std::thread::scope(|s| {
+            s.spawn(|| run(n));
+            s.spawn(|| run(n));
+        });
+        let two = (2 * n) as f64 / t.elapsed().as_secs_f64();
+        println!("  {w}x{h}: {one:.2} {two:.2} {:.2}x", two / one);
+    }
+}
+
 fn breakdown(_c: &mut Criterion) {
     stage_breakdown();
+    two_in_flight();
 }
 
 criterion_group!(benches, bench, breakdown);
