@@ -93,8 +93,8 @@ pub struct Args {
     /// optional); the others are held out and evaluated at the end. Default: all.
     #[arg(long)]
     real_train: Option<String>,
-    /// Fraction of each batch drawn from the real pairs.
-    #[arg(long, default_value_t = 0.25)]
+    /// Fraction of each batch drawn from the real pairs (the rest are synthetic places).
+    #[arg(long, default_value_t = 0.5)]
     real_share: f64,
     /// Real pairs within this many files of each other are never in one batch (neighbouring
     /// frames are nearly the same view).
@@ -119,8 +119,8 @@ fn real_pairs(args: &Args, h: usize, w: usize) -> Result<Option<RealPairs>> {
     let (Some(db_dir), Some(q_dir)) = (&args.real_database, &args.real_queries) else {
         return Ok(None);
     };
-    let mut db = load_images(db_dir)?;
-    let mut q = load_images(q_dir)?;
+    let db = load_images(db_dir)?;
+    let q = load_images(q_dir)?;
     if db.len() != q.len() {
         bail!(
             "{} has {} images, {} has {}: real pairs need aligned folders",
@@ -140,7 +140,7 @@ fn real_pairs(args: &Args, h: usize, w: usize) -> Result<Option<RealPairs>> {
     }
     let (mut held_db, mut held_q) = (Vec::new(), Vec::new());
     let (mut train_db, mut train_q) = (Vec::new(), Vec::new());
-    for (i, (d, qq)) in db.drain(..).zip(q.drain(..)).enumerate() {
+    for (i, (d, qq)) in db.into_iter().zip(q).enumerate() {
         if range.contains(&i) {
             train_db.push(d);
             train_q.push(qq);
