@@ -2,11 +2,11 @@
 //!
 //! The same shapes as the flow backbone's Twins-SVT blocks (pre-norm `x += Attn(LN(x));
 //! x += MLP(LN(x))`, attention either locally grouped in windows (LSA) or global with
-//! sub-sampled keys (GSA)). Everything keeps the autograd graph: softmax is
-//! `candle_nn::ops::softmax` and layer norm `layer_norm_slow` whenever gradients are tracked
-//! (candle's fused kernels have no backward pass).
+//! sub-sampled keys (GSA)). Layer norm, attention, the token reshapes and the softmax are the
+//! backbone's own (`crate::flow::nn`); they keep the autograd graph whenever gradients are
+//! tracked (candle's fused kernels have no backward pass).
 
-use candle_core::{D, Module, Result, Tensor};
+use candle_core::{Module, Result, Tensor};
 use candle_nn::{Init, VarBuilder};
 
 /// Weight initialisation of linear layers (normal, std 0.02, as Twins and MixVPR).
@@ -17,37 +17,7 @@ pub(crate) const INIT: Init = Init::Randn {
 
 /// Softmax over the last dimension, differentiable when gradients are tracked.
 pub(crate) fn softmax_last(x: &Tensor) -> Result<Tensor> {
-    if !x.track_op() && x.is_contiguous() {
-        candle_nn::ops::softmax_last_dim(x)
-    } else {
-        candle_nn::ops::softmax(x, D::Minus1)
-    }
-}
-
-/// Layer normalisation over the last dimension.
-#[derive(Clone, Debug)]
-pub(crate) struct LayerNorm {
-    weight: Tensor,
-    bias: Tensor,
-}
-
-impl LayerNorm {
-    pub(crate) fn new(vb: VarBuilder, dim: usize) -> Result<Self> {
-        Ok(Self {
-            weight: vb.get_with_hints(dim, "weight", Init::Const(1.0))?,
-            bias: vb.get_with_hints(dim, "bias", Init::Const(0.0))?,
-        })
-    }
-}
-
-impl Module for LayerNorm {
-    fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        if x.track_op() || self.weight.track_op() || !x.is_contiguous() {
-            candle_nn::ops::layer_norm_slow(x, &self.weight, &self.bias, 1e-5)
-        } else {
-            candle_nn::ops::layer_norm(x, &self.weight, &self.bias, 1e-5)
-        }
-    }
+    crate::flow::nn::softmax(x, x.rank().saturating_sub(1))
 }
 
 /// `y = x W^T + b` over the last dimension.
@@ -110,40 +80,6 @@ impl Module for Conv {
         x.conv2d(&self.weight, self.pad, self.stride, 1, 1)?
             .broadcast_add(&self.bias.reshape((1, (), 1, 1))?)
     }
-}
-
-/// `[B, C, H, W]` to tokens `[B, H*W, C]`.
-pub(crate) fn to_tokens(x: &Tensor) -> Result<Tensor> {
-    let (b, c, h, w) = x.dims4()?;
-    x.reshape((b, c, h * w))?.transpose(1, 2)?.contiguous()
-}
-
-/// Tokens `[B, H*W, C]` to `[B, C, H, W]`.
-pub(crate) fn from_tokens(t: &Tensor, h: usize, w: usize) -> Result<Tensor> {
-    let (b, _, c) = t.dims3()?;
-    t.transpose(1, 2)?.contiguous()?.reshape((b, c, h, w))
-}
-
-/// Multi-head scaled dot-product attention: `q` `[B, Nq, C]`, `k`, `v` `[B, Nk, C]`.
-pub(crate) fn attention(q: &Tensor, k: &Tensor, v: &Tensor, heads: usize) -> Result<Tensor> {
-    let (b, nq, c) = q.dims3()?;
-    let nk = k.dim(1)?;
-    let hd = c / heads;
-    let scale = 1.0 / (hd as f64).sqrt();
-    let split = |t: &Tensor, n: usize| -> Result<Tensor> {
-        t.reshape((b, n, heads, hd))?
-            .transpose(1, 2)?
-            .contiguous()?
-            .reshape((b * heads, n, hd))
-    };
-    let (qh, kh, vh) = (split(q, nq)?, split(k, nk)?, split(v, nk)?);
-    let s = (qh.matmul(&kh.transpose(1, 2)?.contiguous()?)? * scale)?;
-    let a = softmax_last(&s)?;
-    a.matmul(&vh)?
-        .reshape((b, heads, nq, hd))?
-        .transpose(1, 2)?
-        .contiguous()?
-        .reshape((b, nq, c))
 }
 
 /// Attention of a block: windows (LSA) or sub-sampled global keys (GSA).
@@ -286,4 +222,4 @@ impl Block {
 
 /// Separable linear resampling, shared with the flow backbone (area average when shrinking,
 /// bilinear with half-pixel centres when growing; differentiable).
-pub(crate) use crate::flow::nn::resample2d;
+pub(crate) use crate::flow::nn::{LayerNorm, attention, from_tokens, resample2d, to_tokens};
