@@ -8,9 +8,9 @@
 //! `preset size mode ms/pair pairs/s GFLOP/pair GFLOP/s %peak`. "pair" runs both encoders;
 //! "stream" reuses the previous frame's encoding (one encoder pass per pair, as in a video).
 //! A stage breakdown follows (encoder, correlation + latent cost encoder, one decoder
-//! iteration, triple head), then the `tiny` throughput with one streamed pair in flight per core
-//! (two OS threads; run with `RAYON_NUM_THREADS=1` so candle's own operations stay on their
-//! thread). `FLOWLOOP_BENCH_PRESET=tiny` limits these to one preset, and a criterion filter that
+//! iteration, triple head), then the `tiny` throughput of `Estimator::estimate_sequence` with one
+//! worker and with one pair in flight per core (run with `CANDLE_NUM_THREADS=1` so candle's own
+//! element-wise pool does not serialise the workers). `FLOWLOOP_BENCH_PRESET=tiny` limits these to one preset, and a criterion filter that
 //! matches nothing (e.g. `-- none`) skips the criterion part.
 
 #![allow(clippy::expect_used, clippy::unwrap_used)]
@@ -297,47 +297,69 @@ fn stage_breakdown() {
     }
 }
 
-/// Throughput with one streamed pair in flight per core: two OS threads, each encoding its next
-/// frame and running the flow + heads on a shared network (the way a pipeline would overlap
-/// consecutive pairs), against one thread doing the same pairs, in the same run.
-fn two_in_flight() {
+/// Streamed throughput of the library's `Estimator::estimate_sequence` (each frame encoded
+/// once, consecutive pairs) with one worker and with one pair in flight per core, in the same
+/// run. Run with `CANDLE_NUM_THREADS=1` so that the workers do not queue on candle's shared
+/// element-wise pool.
+fn sequence_throughput() {
     let only = std::env::var("FLOWLOOP_BENCH_PRESET").ok();
     if only.as_deref().is_some_and(|o| o != "tiny") {
         return;
     }
-    println!("\npairs in flight (tiny, streamed pairs/s): size, 1 thread, 2 threads, ratio");
+    let cores = std::thread::available_parallelism().map_or(2, |n| n.get());
+    println!(
+        "\nEstimator::estimate_sequence (tiny, pairs/s over 41 frames): size, 1 worker, {cores} workers, ratio"
+    );
     for (preset, h, w) in CASES {
         if preset != "tiny" {
             continue;
         }
-        let (iters, net, img0, img1, intr) = setup(preset, h, w);
-        let e0 = net.flow_net().encode(&img0).expect("encode");
-        let run = |n: usize| {
-            for _ in 0..n {
-                let e1 = net.flow_net().encode(&img1).expect("encode");
-                let _ = net
-                    .forward_encoded(&e0, &e1, &intr, iters, false)
-                    .expect("forward");
-            }
+        let cfg = ModelConfig::preset(preset).expect("preset");
+        // The one-worker baseline runs on a one-thread pool too (its best setting: candle's
+        // threads inside one tiny pair only add overhead).
+        let est = flowloop::heads::Estimator::new(constant_net(&cfg, &Device::Cpu), &Device::Cpu);
+        let single =
+            flowloop::heads::Estimator::new(constant_net(&cfg, &Device::Cpu), &Device::Cpu)
+                .with_threads(1)
+                .expect("pool");
+        let k = flowloop::geometry::PinholeIntrinsics::new(
+            w as f64 / 2.0,
+            w as f64 / 2.0,
+            w as f64 / 2.0,
+            h as f64 / 2.0,
+            w as u32,
+            h as u32,
+        )
+        .expect("camera");
+        let frames: Vec<image::RgbImage> = (0..41u32)
+            .map(|i| {
+                image::RgbImage::from_fn(w as u32, h as u32, |x, y| {
+                    let v = ((x * 7 + y * 13 + i * 3) % 251) as u8;
+                    image::Rgb([v, v.wrapping_mul(3), v.wrapping_add(i as u8)])
+                })
+            })
+            .collect();
+        let input: Vec<(&image::RgbImage, _)> = frames.iter().map(|f| (f, k)).collect();
+        let rate = |est: &flowloop::heads::Estimator, workers: usize| {
+            let _ = est
+                .estimate_sequence(&input[..3], workers)
+                .expect("warm-up");
+            let t = Instant::now();
+            let n = est
+                .estimate_sequence(&input, workers)
+                .expect("sequence")
+                .len();
+            n as f64 / t.elapsed().as_secs_f64()
         };
-        let n = 20;
-        run(2);
-        let t = Instant::now();
-        run(2 * n);
-        let one = (2 * n) as f64 / t.elapsed().as_secs_f64();
-        let t = Instant::now();
-        std::thread::scope(|s| {
-            s.spawn(|| run(n));
-            s.spawn(|| run(n));
-        });
-        let two = (2 * n) as f64 / t.elapsed().as_secs_f64();
-        println!("  {w}x{h}: {one:.2} {two:.2} {:.2}x", two / one);
+        let one = rate(&single, 1);
+        let many = rate(&est, cores);
+        println!("  {w}x{h}: {one:.2} {many:.2} {:.2}x", many / one);
     }
 }
 
 fn breakdown(_c: &mut Criterion) {
     stage_breakdown();
-    two_in_flight();
+    sequence_throughput();
 }
 
 criterion_group!(benches, bench, breakdown);

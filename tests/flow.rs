@@ -109,7 +109,11 @@ fn batch_of(w: u32, h: u32) -> Batch {
             places.labels.push(p as usize);
         }
     }
-    Batch { pairs, places }
+    Batch {
+        pairs,
+        flow_pairs: Vec::new(),
+        places,
+    }
 }
 
 fn small_model() -> ModelConfig {
@@ -477,4 +481,132 @@ fn learned_odometry_on_three_kitti_frames_is_finite_and_within_measured_bounds()
             );
         }
     }
+}
+
+/// The shipped weights as constants (inference: the fused kernels run).
+fn shipped_net() -> DualTaskNet {
+    DualTaskNet::from_safetensors_bytes(
+        flowloop::odometry::TINY_WEIGHTS,
+        std::path::Path::new("tiny"),
+        None,
+        &Device::Cpu,
+    )
+    .unwrap()
+}
+
+fn max_abs_diff(a: &[f32], b: &[f32]) -> f32 {
+    assert_eq!(a.len(), b.len());
+    a.iter()
+        .zip(b)
+        .map(|(x, y)| (x - y).abs())
+        .fold(0.0, f32::max)
+}
+
+#[test]
+fn inference_kernels_give_the_training_path_numbers() {
+    // The same weights as variables (gradients tracked: composed candle operations) and as
+    // constants (the direct lookup and convex-upsampling kernels).
+    let dev = Device::Cpu;
+    let constant = shipped_net();
+    let cfg = constant.config().clone();
+    let (tracked, store) = DualTaskNet::init(&cfg, 0, &dev).unwrap();
+    let tensors = candle_core::safetensors::load_buffer(flowloop::odometry::TINY_WEIGHTS, &dev)
+        .unwrap()
+        .into_iter()
+        .collect();
+    store.assign(&tensors).unwrap();
+    let b = batch();
+    let (i0, i1) = (images(&b, 0), images(&b, 1));
+    let cams: Vec<PinholeIntrinsics> = b.pairs.iter().map(|p| p.intrinsics).collect();
+    let intr = constant
+        .intrinsics_input(&cams, H as usize, W as usize, &dev)
+        .unwrap();
+    let a = constant.forward(&i0, &i1, &intr, 4, false).unwrap();
+    let t = tracked.forward(&i0, &i1, &intr, 4, false).unwrap();
+    let v = |x: &Tensor| x.detach().flatten_all().unwrap().to_vec1::<f32>().unwrap();
+    let fa = v(&a.flow.final_flow().unwrap().detach());
+    let ft = v(&t.flow.final_flow().unwrap().detach());
+    let d = max_abs_diff(&fa, &ft);
+    let scale = ft.iter().fold(0.0f32, |m, x| m.max(x.abs()));
+    assert!(
+        d < 1e-3 * scale.max(1.0),
+        "flow differs by {d} (max |flow| {scale})"
+    );
+    assert!(max_abs_diff(&v(&a.pose), &v(&t.pose)) < 1e-4);
+}
+
+#[test]
+fn streaming_and_sequence_estimates_equal_the_pair_call() {
+    let est = flowloop::heads::Estimator::new(shipped_net(), &Device::Cpu);
+    let k = camera();
+    let frames: Vec<image::RgbImage> = [(0, 0), (3, -2), (7, -3)]
+        .iter()
+        .map(|&(dx, dy)| shifted_pair(3, dx, dy, (W, H)).1)
+        .collect();
+    let direct: Vec<_> = frames
+        .windows(2)
+        .map(|f| est.estimate_images(&f[0], &f[1], &k).unwrap())
+        .collect();
+    let enc: Vec<_> = frames.iter().map(|f| est.encode(f, &k).unwrap()).collect();
+    let input: Vec<(&image::RgbImage, PinholeIntrinsics)> = frames.iter().map(|f| (f, k)).collect();
+    for workers in [1, 2, 3] {
+        let seq = est.estimate_sequence(&input, workers).unwrap();
+        assert_eq!(seq.len(), 2);
+        for (i, (s, d)) in seq.iter().zip(&direct).enumerate() {
+            let e = est.estimate_encoded(&enc[i], &enc[i + 1]).unwrap();
+            for got in [s, &e] {
+                assert!(
+                    max_abs_diff(&got.flow.data, &d.flow.data) < 1e-4,
+                    "pair {i}"
+                );
+                assert!(max_abs_diff(&got.descriptor0, &d.descriptor0) < 1e-5);
+                let dr =
+                    (got.cam0_from_cam1.rotation.inverse() * d.cam0_from_cam1.rotation).angle();
+                assert!(
+                    dr < 1e-5
+                        && (got.cam0_from_cam1.translation - d.cam0_from_cam1.translation).norm()
+                            < 1e-5
+                );
+            }
+        }
+    }
+    assert!(est.estimate_sequence(&input[..1], 2).unwrap().is_empty());
+    let other = image::RgbImage::new(W + 8, H);
+    let err = est.estimate_encoded(&enc[0], &est.encode(&other, &camera_of(W + 8, H)).unwrap());
+    assert!(err.is_err());
+}
+
+#[test]
+fn flow_only_pairs_add_to_the_flow_loss_and_not_to_the_pose_loss() {
+    let model = small_model();
+    let cfg = train_config();
+    let plain = batch();
+    let mut with = plain.clone();
+    let (img0, img1, flow) = shifted_pair(77, 2, 1, (W, H));
+    with.flow_pairs
+        .push(flowloop::heads::FlowSample { img0, img1, flow });
+    let a = Trainer::new(&model, &cfg, &Device::Cpu)
+        .unwrap()
+        .train_on(&plain)
+        .unwrap();
+    let b = Trainer::new(&model, &cfg, &Device::Cpu)
+        .unwrap()
+        .train_on(&with)
+        .unwrap();
+    // Same parameters before the step: the pose loss sees only the VO pairs.
+    assert!((a.pose - b.pose).abs() < 1e-5, "{} vs {}", a.pose, b.pose);
+    assert!((a.vpr - b.vpr).abs() < 1e-5);
+    // The flow loss is a mean over all pairs' pixels: a third pair with its own flow moves it.
+    assert!((a.flow - b.flow).abs() > 1e-3, "{} vs {}", a.flow, b.flow);
+    // A flow pair of another size is refused, naming the pair.
+    let mut bad = plain.clone();
+    let (img0, img1, flow) = shifted_pair(78, 1, 1, (W + 8, H));
+    bad.flow_pairs
+        .push(flowloop::heads::FlowSample { img0, img1, flow });
+    let err = Trainer::new(&model, &cfg, &Device::Cpu)
+        .unwrap()
+        .train_on(&bad)
+        .unwrap_err()
+        .to_string();
+    assert!(err.contains("pair 2"), "{err}");
 }

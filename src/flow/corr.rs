@@ -10,13 +10,15 @@
 
 use candle_core::{DType, Result, Tensor};
 
-/// All-pairs correlation: `f0, f1` are `[B, C, h, w]`; returns `[B*h*w, 1, h, w]`.
+/// All-pairs correlation: `f0` is `[B, C, h, w]`, `f1` `[B, C, h1, w1]`; returns
+/// `[B*h*w, 1, h1, w1]`.
 pub(crate) fn all_pairs_correlation(f0: &Tensor, f1: &Tensor) -> Result<Tensor> {
     let (b, c, h, w) = f0.dims4()?;
-    let a = f0.reshape((b, c, h * w))?.transpose(1, 2)?.contiguous()?;
-    let bm = f1.reshape((b, c, h * w))?.contiguous()?;
-    let corr = (a.matmul(&bm)? / (c as f64).sqrt())?;
-    corr.reshape((b * h * w, 1, h, w))
+    let (_, _, h1, w1) = f1.dims4()?;
+    // The 1/sqrt(C) scale is applied to the small factor, not to the h w x h1 w1 product.
+    let a = (f0.reshape((b, c, h * w))?.transpose(1, 2)? / (c as f64).sqrt())?;
+    let bm = f1.reshape((b, c, h1 * w1))?.contiguous()?;
+    a.matmul(&bm)?.reshape((b * h * w, 1, h1, w1))
 }
 
 /// The correlation pyramid for the local lookup.
@@ -28,7 +30,9 @@ pub(crate) struct CorrPyramid {
 
 impl CorrPyramid {
     /// `corr` is `[N, 1, h, w]`; `levels` levels, each 2x average-pooled from the previous one
-    /// (a level stops the pyramid when a side would drop below 1).
+    /// (a level stops the pyramid when a side would drop below 1). The reference for
+    /// [`CorrPyramid::from_features`], which the network uses.
+    #[cfg(test)]
     pub(crate) fn new(corr: &Tensor, levels: usize) -> Result<Self> {
         let (n, _, h, w) = corr.dims4()?;
         let mut out = vec![(corr.reshape((n, h * w))?, h, w)];
@@ -42,6 +46,37 @@ impl CorrPyramid {
             hh /= 2;
             ww /= 2;
             out.push((cur.reshape((n, hh * ww))?, hh, ww));
+        }
+        Ok(Self { levels: out })
+    }
+
+    /// The same pyramid as [`CorrPyramid::new`] from the features: level `l > 0` is the
+    /// correlation of `f0` with `f1` average-pooled `l` times by 2 (pooling the target side of
+    /// the cost volume is linear, so it commutes with the product), which costs `4^-l` of the
+    /// level-0 product instead of a pass over the whole volume. `corr` is level 0, as returned
+    /// by [`all_pairs_correlation`].
+    pub(crate) fn from_features(
+        f0: &Tensor,
+        f1: &Tensor,
+        corr: &Tensor,
+        levels: usize,
+    ) -> Result<Self> {
+        let (n, _, h, w) = corr.dims4()?;
+        let mut out = vec![(corr.reshape((n, h * w))?, h, w)];
+        let mut f = f1.clone();
+        let (mut hh, mut ww) = (h, w);
+        for _ in 1..levels {
+            if hh < 2 || ww < 2 {
+                break;
+            }
+            f = f.avg_pool2d(2)?;
+            hh /= 2;
+            ww /= 2;
+            out.push((
+                all_pairs_correlation(f0, &f)?.reshape((n, hh * ww))?,
+                hh,
+                ww,
+            ));
         }
         Ok(Self { levels: out })
     }
@@ -60,6 +95,46 @@ impl CorrPyramid {
     /// the `(2r+2)^2` integer neighbourhood is gathered once (zero outside the map) and the window
     /// is the weighted sum of its four shifted `(2r+1)^2` sub-blocks.
     pub(crate) fn lookup(&self, coords: &[f32], radius: usize, levels: usize) -> Result<Tensor> {
+        let maps: Vec<&Tensor> = self.levels.iter().map(|l| &l.0).collect();
+        if super::kernels::inference_only(&maps) {
+            return self.lookup_direct(coords, radius, levels);
+        }
+        self.lookup_composed(coords, radius, levels)
+    }
+
+    /// [`CorrPyramid::lookup`] computed by the direct kernel (inference).
+    fn lookup_direct(&self, coords: &[f32], radius: usize, levels: usize) -> Result<Tensor> {
+        let side = 2 * radius + 1;
+        let n = coords.len() / 2;
+        let stride = levels * side * side;
+        let mut out = vec![0f32; n * stride];
+        for (l, (map, h, w)) in self.levels.iter().take(levels).enumerate() {
+            let map = map.contiguous()?;
+            let (storage, layout) = map.storage_and_layout();
+            let candle_core::Storage::Cpu(candle_core::CpuStorage::F32(v)) = &*storage else {
+                candle_core::bail!("lookup: the cost maps must be f32 on the CPU");
+            };
+            let Some((a, b)) = layout.contiguous_offsets() else {
+                candle_core::bail!("lookup: the cost maps must be contiguous");
+            };
+            let scale = 1.0 / (1u32 << l) as f32;
+            super::kernels::lookup_level(
+                &v[a..b],
+                *h,
+                *w,
+                coords,
+                scale,
+                radius,
+                &mut out,
+                stride,
+                l * side * side,
+            );
+        }
+        Tensor::from_vec(out, (n, stride), self.levels[0].0.device())
+    }
+
+    /// [`CorrPyramid::lookup`] as candle operations (differentiable).
+    fn lookup_composed(&self, coords: &[f32], radius: usize, levels: usize) -> Result<Tensor> {
         let side = 2 * radius + 1;
         let s2 = side + 1;
         let mut parts = Vec::with_capacity(levels);
@@ -208,6 +283,65 @@ mod tests {
         }
         // Centre value: 10 * 0.5 + 1.25.
         assert!((out[0][4] - 6.25).abs() < 1e-5);
+    }
+
+    #[test]
+    fn direct_lookup_matches_the_composed_operations() {
+        let dev = Device::Cpu;
+        let (n, h, w) = (40, 9, 11);
+        let corr = Tensor::randn(0f32, 1.0, (n, 1, h, w), &dev).unwrap();
+        let pyr = CorrPyramid::new(&corr, 3).unwrap();
+        // Points inside, on the border, far outside and non-finite.
+        let mut coords = Vec::new();
+        for p in 0..n {
+            let t = p as f32;
+            coords.push(-3.0 + 0.37 * t);
+            coords.push(-2.0 + 0.29 * t);
+        }
+        coords[0] = f32::NAN;
+        coords[3] = 1e6;
+        for radius in [0, 1, 3] {
+            for levels in [1, 2, 4] {
+                let a = pyr.lookup_direct(&coords, radius, levels).unwrap();
+                let b = pyr.lookup_composed(&coords, radius, levels).unwrap();
+                assert_eq!(a.dims(), b.dims());
+                let d = (a - b)
+                    .unwrap()
+                    .abs()
+                    .unwrap()
+                    .max_all()
+                    .unwrap()
+                    .to_scalar::<f32>()
+                    .unwrap();
+                assert!(d < 1e-5, "radius {radius}, levels {levels}: {d}");
+            }
+        }
+    }
+
+    #[test]
+    fn pyramid_from_features_equals_the_pooled_volume() {
+        let dev = Device::Cpu;
+        // Odd sides: pooling drops the last row/column at every level, in both constructions.
+        let (b, c, h, w) = (2, 6, 9, 7);
+        let f0 = Tensor::randn(0f32, 1.0, (b, c, h, w), &dev).unwrap();
+        let f1 = Tensor::randn(0f32, 1.0, (b, c, h, w), &dev).unwrap();
+        let corr = all_pairs_correlation(&f0, &f1).unwrap();
+        let a = CorrPyramid::new(&corr, 4).unwrap();
+        let f = CorrPyramid::from_features(&f0, &f1, &corr, 4).unwrap();
+        assert_eq!(a.num_levels(), 3);
+        assert_eq!(f.num_levels(), a.num_levels());
+        for ((x, xh, xw), (y, yh, yw)) in a.levels.iter().zip(&f.levels) {
+            assert_eq!((xh, xw), (yh, yw));
+            let d = (x - y)
+                .unwrap()
+                .abs()
+                .unwrap()
+                .max_all()
+                .unwrap()
+                .to_scalar::<f32>()
+                .unwrap();
+            assert!(d < 1e-5, "level {xh}x{xw}: {d}");
+        }
     }
 
     #[test]

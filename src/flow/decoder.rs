@@ -305,12 +305,13 @@ impl Decoder {
         })
     }
 
-    /// Runs `iters` iterations. `corr` is the `[B*h*w, 1, h, w]` cost volume, `memory` the
-    /// `[B*h*w, K, D]` cost memory, `net`/`inp` the `[B, *, h, w]` hidden state and context input.
+    /// Runs `iters` iterations. `pyramid` is the lookup pyramid of the `[B*h*w, 1, h, w]` cost
+    /// volume (with at least the decoder's levels), `memory` the `[B*h*w, K, D]` cost memory,
+    /// `net`/`inp` the `[B, *, h, w]` hidden state and context input.
     #[allow(clippy::too_many_arguments)]
     pub(crate) fn forward(
         &self,
-        corr: &Tensor,
+        pyramid: &CorrPyramid,
         memory: &Tensor,
         net: &Tensor,
         inp: &Tensor,
@@ -320,8 +321,7 @@ impl Decoder {
         iters: usize,
         all_predictions: bool,
     ) -> Result<DecoderOutput> {
-        let dev = corr.device();
-        let pyramid = CorrPyramid::new(corr, self.levels)?;
+        let dev = memory.device();
         let (mk, mv) = self.memory_attn.prepare(memory)?;
         let gma_attn = match &self.gma {
             Some(g) => Some(g.attention(inp)?),
@@ -339,7 +339,7 @@ impl Decoder {
         }
         // coords1 on the host (N x 2), and the flow as a tensor for the gradient path.
         let mut coords1 = grid.clone();
-        let mut flow = Tensor::zeros((b, 2, h, w), corr.dtype(), dev)?;
+        let mut flow = Tensor::zeros((b, 2, h, w), memory.dtype(), dev)?;
         let mut net = net.clone();
         let mut predictions = Vec::new();
         for it in 0..iters {
@@ -397,7 +397,17 @@ impl Decoder {
 /// `s = 8 sy + sx`; the softmax over the nine neighbours and the weighted sum are unrolled over
 /// `k` on contiguous `[B, 64, h w]` slices (element-wise work only: candle's reductions over a
 /// middle axis are several times slower).
+///
+/// In inference (see [`super::kernels::inference_only`]) a direct loop computes the same.
 pub(crate) fn convex_upsample(flow: &Tensor, mask: &Tensor) -> Result<Tensor> {
+    if super::kernels::inference_only(&[flow, mask]) {
+        return super::kernels::convex_upsample(flow, mask);
+    }
+    convex_upsample_composed(flow, mask)
+}
+
+/// [`convex_upsample`] as candle operations (differentiable).
+pub(crate) fn convex_upsample_composed(flow: &Tensor, mask: &Tensor) -> Result<Tensor> {
     let (b, _, h, w) = flow.dims4()?;
     let hw = h * w;
     let m = mask.reshape((b, 9, 64, hw))?;

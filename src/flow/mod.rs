@@ -33,6 +33,7 @@ mod corr;
 mod cost;
 mod decoder;
 mod encoder;
+mod kernels;
 mod loss;
 mod model;
 pub(crate) mod nn;

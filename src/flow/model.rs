@@ -1,6 +1,6 @@
 //! The flow network: encoder, correlation, latent cost encoding, iterative decoder.
 
-use super::corr::all_pairs_correlation;
+use super::corr::{CorrPyramid, all_pairs_correlation};
 use super::cost::LatentCostEncoder;
 use super::decoder::Decoder;
 use super::encoder::TwinsEncoder;
@@ -160,8 +160,14 @@ impl FlowNet {
         })?;
         let net = ctx.narrow(1, 0, hd)?.tanh()?;
         let inp = ctx.narrow(1, hd, self.cfg.decoder.input_dim)?.relu()?;
-        let out = self.decoder.forward(
+        let pyramid = CorrPyramid::from_features(
+            &e0.features,
+            &e1.features,
             &corr,
+            self.cfg.decoder.corr_levels,
+        )?;
+        let out = self.decoder.forward(
+            &pyramid,
             &memory,
             &net,
             &inp,

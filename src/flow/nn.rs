@@ -356,8 +356,10 @@ pub(crate) fn attention(q: &Tensor, k: &Tensor, v: &Tensor, heads: usize) -> Res
     let nk = k.dim(1)?;
     let hd = c / heads;
     let scale = 1.0 / (hd as f64).sqrt();
+    // The scale goes on the queries: fewer values than the scores whenever Nk > C / heads.
+    let q = (q * scale)?;
     if heads == 1 {
-        let s = (q.matmul(&k.transpose(1, 2)?)? * scale)?;
+        let s = q.matmul(&k.transpose(1, 2)?)?;
         let a = softmax(&s, 2)?;
         return a.matmul(&v.contiguous()?);
     }
@@ -367,8 +369,8 @@ pub(crate) fn attention(q: &Tensor, k: &Tensor, v: &Tensor, heads: usize) -> Res
             .contiguous()?
             .reshape((b * heads, n, hd))
     };
-    let (qh, kh, vh) = (split(q, nq)?, split(k, nk)?, split(v, nk)?);
-    let s = (qh.matmul(&kh.transpose(1, 2)?)? * scale)?;
+    let (qh, kh, vh) = (split(&q, nq)?, split(k, nk)?, split(v, nk)?);
+    let s = qh.matmul(&kh.transpose(1, 2)?)?;
     let a = softmax(&s, 2)?;
     a.matmul(&vh)?
         .reshape((b, heads, nq, hd))?

@@ -8,7 +8,7 @@
 use super::ModelConfig;
 use super::net::DualTaskNet;
 use super::train::se3_from_prediction;
-use crate::flow::FlowError;
+use crate::flow::{EncodedImage, FlowError};
 use crate::formats::FlowField;
 use crate::geometry::{PinholeIntrinsics, Se3};
 use crate::input::Frame;
@@ -44,6 +44,27 @@ pub struct PairEstimate {
     pub cam0_from_cam1: Se3,
     /// L2-normalised place descriptor of frame 0.
     pub descriptor0: Vec<f32>,
+}
+
+/// A frame run through the network's encoder once, for any number of pairs (in a video each
+/// frame is the second frame of one pair and the first of the next, so the stream costs one
+/// encoder pass per pair instead of two).
+#[derive(Clone, Debug)]
+pub struct EncodedFrame {
+    encoded: EncodedImage,
+    /// Image size.
+    size: (u32, u32),
+    /// Network input size.
+    net_size: (u32, u32),
+    /// Camera at the image size.
+    intrinsics: PinholeIntrinsics,
+}
+
+impl EncodedFrame {
+    /// The image size `(w, h)`.
+    pub fn size(&self) -> (u32, u32) {
+        self.size
+    }
 }
 
 /// Runs a [`DualTaskNet`] on frame pairs.
@@ -153,6 +174,167 @@ impl Estimator {
             .ok_or_else(|| FlowError::Input("empty batch result".into()))
     }
 
+    /// Encodes one frame for [`Estimator::estimate_encoded`].
+    ///
+    /// # Errors
+    /// Tensor errors.
+    pub fn encode(
+        &self,
+        image: &image::RgbImage,
+        intrinsics: &PinholeIntrinsics,
+    ) -> Result<EncodedFrame, FlowError> {
+        self.install(|| self.encode_here(image, intrinsics))
+    }
+
+    /// [`Estimator::encode`] on the calling thread's pool.
+    fn encode_here(
+        &self,
+        image: &image::RgbImage,
+        intrinsics: &PinholeIntrinsics,
+    ) -> Result<EncodedFrame, FlowError> {
+        let (t, size, net_size) = self.prepare(std::slice::from_ref(image))?;
+        Ok(EncodedFrame {
+            encoded: self.net.flow_net().encode(&t)?,
+            size,
+            net_size,
+            intrinsics: *intrinsics,
+        })
+    }
+
+    /// Flow, motion and descriptor for a pair of encoded frames (same size; frame 0's camera is
+    /// used for the intrinsics layer).
+    ///
+    /// # Errors
+    /// [`FlowError::Input`] for frames of different sizes; tensor errors.
+    pub fn estimate_encoded(
+        &self,
+        frame0: &EncodedFrame,
+        frame1: &EncodedFrame,
+    ) -> Result<PairEstimate, FlowError> {
+        self.install(|| self.estimate_encoded_here(frame0, frame1))
+    }
+
+    /// [`Estimator::estimate_encoded`] on the calling thread's pool.
+    fn estimate_encoded_here(
+        &self,
+        frame0: &EncodedFrame,
+        frame1: &EncodedFrame,
+    ) -> Result<PairEstimate, FlowError> {
+        if frame0.size != frame1.size || frame0.net_size != frame1.net_size {
+            return Err(FlowError::Input(format!(
+                "encoded frames of different sizes: {:?} and {:?}",
+                frame0.size, frame1.size
+            )));
+        }
+        let (w, h) = frame0.size;
+        let (nw, nh) = frame0.net_size;
+        let cam = if (nw, nh) != (w, h) {
+            frame0.intrinsics.resized(nw, nh)
+        } else {
+            frame0.intrinsics
+        };
+        let intr = self
+            .net
+            .intrinsics_input(&[cam], nh as usize, nw as usize, &self.device)?;
+        let out =
+            self.net
+                .forward_encoded(&frame0.encoded, &frame1.encoded, &intr, self.iters, false)?;
+        let mut v = self.estimates(&out, frame0.size, frame0.net_size)?;
+        v.pop()
+            .ok_or_else(|| FlowError::Input("empty batch result".into()))
+    }
+
+    /// Estimates for every consecutive pair `(i, i + 1)` of `frames` (one size), with up to
+    /// `workers` pairs in flight on as many threads, each frame encoded once.
+    ///
+    /// Each worker runs its pairs on a pool of one thread, so the parallelism is across pairs
+    /// (the `tiny` network's operations are too small to gain from threads inside one pair).
+    /// candle's element-wise operations share one process-wide pool; start the process with
+    /// `CANDLE_NUM_THREADS=1` so the workers do not queue on it. `workers = 1` is the plain
+    /// streaming loop.
+    ///
+    /// # Errors
+    /// [`FlowError::Input`] for mixed sizes or a thread failure; tensor errors (the first one).
+    pub fn estimate_sequence(
+        &self,
+        frames: &[(&image::RgbImage, PinholeIntrinsics)],
+        workers: usize,
+    ) -> Result<Vec<PairEstimate>, FlowError> {
+        use std::sync::OnceLock;
+        use std::sync::atomic::{AtomicUsize, Ordering};
+        let pairs = frames.len().saturating_sub(1);
+        if pairs == 0 {
+            return Ok(Vec::new());
+        }
+        let encoded: Vec<OnceLock<Result<EncodedFrame, String>>> =
+            (0..frames.len()).map(|_| OnceLock::new()).collect();
+        let get = |i: usize| -> Result<&EncodedFrame, FlowError> {
+            encoded[i]
+                .get_or_init(|| {
+                    self.encode_here(frames[i].0, &frames[i].1)
+                        .map_err(|e| e.to_string())
+                })
+                .as_ref()
+                .map_err(|e| FlowError::Input(format!("frame {i}: {e}")))
+        };
+        let next = AtomicUsize::new(0);
+        let work = || -> Result<Vec<(usize, PairEstimate)>, FlowError> {
+            let mut done = Vec::new();
+            loop {
+                let p = next.fetch_add(1, Ordering::Relaxed);
+                if p >= pairs {
+                    return Ok(done);
+                }
+                let est = self.estimate_encoded_here(get(p)?, get(p + 1)?)?;
+                done.push((p, est));
+            }
+        };
+        let workers = workers.clamp(1, pairs);
+        let mut all = if workers == 1 {
+            self.install(work)?
+        } else {
+            let results: Vec<Result<Vec<(usize, PairEstimate)>, FlowError>> =
+                std::thread::scope(|s| {
+                    let handles: Vec<_> = (0..workers)
+                        .map(|_| {
+                            s.spawn(|| {
+                                let pool = rayon::ThreadPoolBuilder::new()
+                                    .num_threads(1)
+                                    .build()
+                                    .map_err(|e| {
+                                    FlowError::Input(format!("cannot build a thread pool: {e}"))
+                                })?;
+                                pool.install(work)
+                            })
+                        })
+                        .collect();
+                    handles
+                        .into_iter()
+                        .map(|h| {
+                            h.join().unwrap_or_else(|_| {
+                                Err(FlowError::Input("a worker thread panicked".into()))
+                            })
+                        })
+                        .collect()
+                });
+            let mut all = Vec::with_capacity(pairs);
+            for r in results {
+                all.extend(r?);
+            }
+            all
+        };
+        all.sort_by_key(|(p, _)| *p);
+        Ok(all.into_iter().map(|(_, e)| e).collect())
+    }
+
+    /// Runs `f` on the estimator's pool, if it has one.
+    fn install<R: Send>(&self, f: impl FnOnce() -> R + Send) -> R {
+        match &self.pool {
+            Some(p) => p.install(f),
+            None => f(),
+        }
+    }
+
     /// Flow, motion and descriptor for a batch of pairs, all of one size, in one network call.
     ///
     /// # Errors
@@ -258,6 +440,18 @@ impl Estimator {
             .net
             .intrinsics_input(&cams, nh as usize, nw as usize, &self.device)?;
         let out = self.net.forward(&t0, &t1, &intr, self.iters, false)?;
+        self.estimates(&out, (w, h), (nw, nh))
+    }
+
+    /// The network output of a batch as estimates at the image size `(w, h)` (flow resampled
+    /// from the network size `(nw, nh)` when the frames were resized, cropped when padded).
+    fn estimates(
+        &self,
+        out: &super::PairOutput,
+        (w, h): (u32, u32),
+        (nw, nh): (u32, u32),
+    ) -> Result<Vec<PairEstimate>, FlowError> {
+        let resized = self.input_size.is_some() && (nw, nh) != (w, h);
         let flow = out.flow.final_flow()?.to_dtype(candle_core::DType::F32)?;
         let flow = if resized {
             let f = crate::flow::nn::resample2d(&flow, h as usize, w as usize)?;
@@ -273,6 +467,7 @@ impl Estimator {
         let desc = out.descriptor0.to_vec2::<f32>()?;
         let std = self.net.config().heads.pose_std;
         let (wu, hu) = (w as usize, h as usize);
+        let b = pose.len();
         let mut res = Vec::with_capacity(b);
         for i in 0..b {
             let fi = flow.get(i)?.flatten_all()?.to_vec1::<f32>()?;

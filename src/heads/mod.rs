@@ -22,6 +22,7 @@
 
 mod flops;
 mod infer;
+mod layered_data;
 mod loss;
 pub(crate) mod mixer;
 mod net;
@@ -30,7 +31,8 @@ mod synth_data;
 mod train;
 
 pub use flops::{encoder_forward_flops, flow_forward_flops, head_forward_flops};
-pub use infer::{Estimator, PairEstimate, frame_to_tensor};
+pub use infer::{EncodedFrame, Estimator, PairEstimate, frame_to_tensor};
+pub use layered_data::{FlowSample, layered_pair};
 pub use loss::{MsLossOutput, MultiSimilarity, mine_pairs, multi_similarity_loss, pose_loss};
 pub use net::{
     CONFIG_METADATA_KEY, DualTaskNet, PairOutput, intrinsics_tensor, safetensors_bytes,

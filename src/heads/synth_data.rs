@@ -9,10 +9,13 @@
 //! - **Place batches**: `P` places (random route poses) seen `M` times each under different
 //!   conditions and from perturbed viewpoints (yaw, lateral and forward offsets); the label is
 //!   the place index.
+//! - **Layered pairs** (optional, `layered_pairs` per step): FlyingChairs-style flow-only pairs
+//!   ([`layered_pair`]) textured with views of the training worlds.
 //! - **Held-out pairs**: the same generator on worlds never used for training.
 //!
 //! Everything is a function of `(seed, step)`: the batch of step `k` is the same in a resumed run.
 
+use super::layered_data::layered_pair;
 use super::train::{Batch, PairSample, PlaceBatch, TrainingData};
 use crate::flow::FlowError;
 use crate::geometry::{PinholeIntrinsics, Se3, Vec3, so3_exp};
@@ -37,6 +40,10 @@ pub struct SynthDataConfig {
     pub sizes: Vec<[u32; 2]>,
     /// VO pairs per step.
     pub pairs: usize,
+    /// Layered flow-only pairs per step ([`layered_pair`]), at the VO size, textured with views
+    /// of the training worlds.
+    #[serde(default)]
+    pub layered_pairs: usize,
     /// Places per place batch (0: no place loss).
     pub places: usize,
     /// Views per place.
@@ -62,6 +69,7 @@ impl Default for SynthDataConfig {
             eval_worlds: vec![1_000_001, 1_000_002],
             sizes: vec![[160, 120]],
             pairs: 4,
+            layered_pairs: 0,
             places: 4,
             views: 3,
             place_size: [128, 96],
@@ -280,8 +288,16 @@ impl TrainingData for SynthData {
         let pairs = (0..self.cfg.pairs)
             .map(|_| self.pair(&mut rng, &self.worlds, &self.routes, size))
             .collect();
+        let flow_pairs = (0..self.cfg.layered_pairs)
+            .map(|_| layered_pair(&self.worlds, &mut rng, size[0], size[1]))
+            .collect::<Option<Vec<_>>>()
+            .ok_or_else(|| data_err("cannot build a layered pair"))?;
         let places = self.places(&mut rng);
-        Ok(Batch { pairs, places })
+        Ok(Batch {
+            pairs,
+            flow_pairs,
+            places,
+        })
     }
 
     fn eval_pairs(&mut self) -> Result<Vec<PairSample>, FlowError> {

@@ -14,7 +14,7 @@ use super::loss::{MultiSimilarity, multi_similarity_loss, pose_loss};
 use super::net::{
     CONFIG_METADATA_KEY, DualTaskNet, intrinsics_tensor, safetensors_bytes, write_atomic,
 };
-use super::{ModelConfig, frame_to_tensor};
+use super::{FlowSample, ModelConfig, frame_to_tensor};
 use crate::flow::{FlowError, ParamStore, SEQUENCE_GAMMA, end_point_error, sequence_loss};
 use crate::formats::FlowField;
 use crate::geometry::{PinholeIntrinsics, Se3, Vec3, so3_log};
@@ -52,6 +52,9 @@ pub struct PlaceBatch {
 pub struct Batch {
     /// VO pairs (all the same size).
     pub pairs: Vec<PairSample>,
+    /// Flow-only pairs (the size of the VO pairs): they add to the flow loss, not to the pose
+    /// loss.
+    pub flow_pairs: Vec<FlowSample>,
     /// Place batch (may be empty: no place loss).
     pub places: PlaceBatch,
 }
@@ -229,13 +232,14 @@ fn images_tensor(imgs: &[&image::RgbImage], dev: &Device) -> candle_core::Result
     Tensor::stack(&ts, 0)
 }
 
-/// Ground truth flow `[B, 2, H, W]` (unknown set to 0) and validity `[B, 1, H, W]`.
-fn flow_tensors(pairs: &[PairSample], dev: &Device) -> candle_core::Result<(Tensor, Tensor)> {
-    let (w, h) = (pairs[0].flow.width, pairs[0].flow.height);
-    let mut f = Vec::with_capacity(pairs.len() * 2 * w * h);
-    let mut valid = Vec::with_capacity(pairs.len() * w * h);
-    for p in pairs {
-        let d = &p.flow.data;
+/// Ground truth flow `[B, 2, H, W]` (unknown set to 0) and validity `[B, 1, H, W]` of flow
+/// fields of one size.
+fn flow_tensors(flows: &[&FlowField], dev: &Device) -> candle_core::Result<(Tensor, Tensor)> {
+    let (w, h) = (flows[0].width, flows[0].height);
+    let mut f = Vec::with_capacity(flows.len() * 2 * w * h);
+    let mut valid = Vec::with_capacity(flows.len() * w * h);
+    for p in flows {
+        let d = &p.data;
         let ok = |i: usize| {
             let (u, v) = (d[2 * i], d[2 * i + 1]);
             u.is_finite() && v.is_finite() && u.abs() < 400.0 && v.abs() < 400.0
@@ -250,20 +254,29 @@ fn flow_tensors(pairs: &[PairSample], dev: &Device) -> candle_core::Result<(Tens
         }
     }
     Ok((
-        Tensor::from_vec(f, (pairs.len(), 2, h, w), dev)?,
-        Tensor::from_vec(valid, (pairs.len(), 1, h, w), dev)?,
+        Tensor::from_vec(f, (flows.len(), 2, h, w), dev)?,
+        Tensor::from_vec(valid, (flows.len(), 1, h, w), dev)?,
     ))
 }
 
-fn check_batch(pairs: &[PairSample]) -> Result<(u32, u32), FlowError> {
+/// The images and flow of a pair, whatever its kind.
+type PairParts<'a> = (&'a image::RgbImage, &'a image::RgbImage, &'a FlowField);
+
+fn parts_of(batch: &Batch) -> Vec<PairParts<'_>> {
+    let vo = batch.pairs.iter().map(|p| (&p.img0, &p.img1, &p.flow));
+    let fl = batch.flow_pairs.iter().map(|p| (&p.img0, &p.img1, &p.flow));
+    vo.chain(fl).collect()
+}
+
+fn check_batch(pairs: &[PairParts<'_>]) -> Result<(u32, u32), FlowError> {
     let first = pairs
         .first()
         .ok_or_else(|| FlowError::Input("empty VO batch".into()))?;
-    let (w, h) = first.img0.dimensions();
-    for (i, p) in pairs.iter().enumerate() {
-        if p.img0.dimensions() != (w, h)
-            || p.img1.dimensions() != (w, h)
-            || (p.flow.width, p.flow.height) != (w as usize, h as usize)
+    let (w, h) = first.0.dimensions();
+    for (i, (img0, img1, flow)) in pairs.iter().enumerate() {
+        if img0.dimensions() != (w, h)
+            || img1.dimensions() != (w, h)
+            || (flow.width, flow.height) != (w as usize, h as usize)
         {
             return Err(FlowError::Input(format!(
                 "pair {i}: images and flow must all be {w}x{h}"
@@ -342,6 +355,36 @@ impl Trainer {
             elapsed_s: 0.0,
             device: device.clone(),
         })
+    }
+
+    /// A fresh trainer (new optimiser state, step 0) whose parameters are those of the weight
+    /// file `path` (fine-tuning); the file's configuration must equal `model`.
+    ///
+    /// # Errors
+    /// [`FlowError::Weights`] naming a missing, mis-shaped or unexpected tensor, [`FlowError::Io`].
+    pub fn init_from(
+        path: &Path,
+        model: &ModelConfig,
+        train: &TrainConfig,
+        device: &Device,
+    ) -> Result<Self, FlowError> {
+        let werr = |m: String| FlowError::Weights {
+            path: path.to_path_buf(),
+            message: m,
+        };
+        let bytes = std::fs::read(path).map_err(|e| FlowError::Io {
+            path: path.to_path_buf(),
+            source: e,
+        })?;
+        // Validates the stored configuration against `model`.
+        DualTaskNet::from_safetensors_bytes(&bytes, path, Some(model), device)?;
+        let tensors = candle_core::safetensors::load_buffer(&bytes, device)
+            .map_err(|e| werr(format!("cannot read tensors: {e}")))?;
+        let tr = Self::new(model, train, device)?;
+        tr.store
+            .assign(&tensors.into_iter().collect())
+            .map_err(werr)?;
+        Ok(tr)
     }
 
     /// Resumes from a checkpoint written by [`Trainer::save_checkpoint`]; `steps` (if given)
@@ -478,14 +521,26 @@ impl Trainer {
 
     /// Losses of `batch` with the current parameters and the autograd graph (no update).
     fn losses(&self, batch: &Batch) -> Result<(Tensor, StepLosses), FlowError> {
-        let (w, h) = check_batch(&batch.pairs)?;
+        if batch.pairs.is_empty() {
+            return Err(FlowError::Input("empty VO batch".into()));
+        }
+        let parts = parts_of(batch);
+        let (w, h) = check_batch(&parts)?;
         let dev = &self.device;
-        let img0: Vec<&image::RgbImage> = batch.pairs.iter().map(|p| &p.img0).collect();
-        let img1: Vec<&image::RgbImage> = batch.pairs.iter().map(|p| &p.img1).collect();
+        let img0: Vec<&image::RgbImage> = parts.iter().map(|p| p.0).collect();
+        let img1: Vec<&image::RgbImage> = parts.iter().map(|p| p.1).collect();
         let t0 = images_tensor(&img0, dev)?;
         let t1 = images_tensor(&img1, dev)?;
-        let (gt, valid) = flow_tensors(&batch.pairs, dev)?;
-        let cams: Vec<PinholeIntrinsics> = batch.pairs.iter().map(|p| p.intrinsics).collect();
+        let flows: Vec<&FlowField> = parts.iter().map(|p| p.2).collect();
+        let (gt, valid) = flow_tensors(&flows, dev)?;
+        // The flow-only pairs have no camera; their pose outputs are not used, so any camera
+        // of the right size does for the intrinsics layer.
+        let cams: Vec<PinholeIntrinsics> = batch
+            .pairs
+            .iter()
+            .map(|p| p.intrinsics)
+            .chain(batch.flow_pairs.iter().map(|_| batch.pairs[0].intrinsics))
+            .collect();
         let stride = self.model_cfg.heads.pose.input_stride;
         let intr = intrinsics_tensor(&cams, h as usize, w as usize, stride, dev)?;
         let std = self.model_cfg.heads.pose_std;
@@ -499,7 +554,7 @@ impl Trainer {
         let gt_motion = Tensor::from_vec(motion, (batch.pairs.len(), 6), dev)?;
         let out = self.net.forward(&t0, &t1, &intr, self.cfg.iters, true)?;
         let l_flow = sequence_loss(&out.flow.predictions, &gt, Some(&valid), SEQUENCE_GAMMA)?;
-        let l_pose = pose_loss(&out.pose, &gt_motion)?;
+        let l_pose = pose_loss(&out.pose.narrow(0, 0, batch.pairs.len())?, &gt_motion)?;
         let [wf, wp, wv] = self.cfg.weights;
         let mut total = ((&l_flow * wf)? + (&l_pose * wp)?)?;
         let mut vpr = 0.0;
@@ -630,13 +685,12 @@ pub(crate) fn evaluate_net(
     let mut n_t = 0usize;
     let std = net.config().heads.pose_std;
     for p in pairs {
-        let one = std::slice::from_ref(p);
-        let (w, h) = check_batch(one)?;
+        let (w, h) = check_batch(&[(&p.img0, &p.img1, &p.flow)])?;
         let t0 = images_tensor(&[&p.img0], dev)?;
         let t1 = images_tensor(&[&p.img1], dev)?;
         let intr = net.intrinsics_input(&[p.intrinsics], h as usize, w as usize, dev)?;
         let out = net.forward(&t0, &t1, &intr, iters, false)?;
-        let (gt, valid) = flow_tensors(one, dev)?;
+        let (gt, valid) = flow_tensors(&[&p.flow], dev)?;
         let pred = out.flow.final_flow()?.detach();
         r.epe += end_point_error(&pred, &gt, Some(&valid))?;
         r.zero_epe += end_point_error(&pred.zeros_like()?, &gt, Some(&valid))?;

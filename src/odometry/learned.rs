@@ -26,7 +26,7 @@ use super::{
 use crate::flow::FlowError;
 use crate::formats::FlowField;
 use crate::geometry::{Mat6, PinholeIntrinsics, Se3, Vec6};
-use crate::heads::{Estimator, PairEstimate};
+use crate::heads::{EncodedFrame, Estimator, PairEstimate};
 use crate::input::Frame;
 use candle_core::Device;
 use std::path::{Path, PathBuf};
@@ -108,7 +108,8 @@ impl Default for LearnedConfig {
 
 struct Reference {
     index: usize,
-    image: image::RgbImage,
+    /// The reference frame through the encoder (each frame is encoded once).
+    encoded: EncodedFrame,
     intrinsics: PinholeIntrinsics,
     world_from_cam_gt: Option<Se3>,
 }
@@ -287,9 +288,13 @@ impl Odometry for LearnedOdometry {
         let k = frame.intrinsics;
         let image = frame.image.to_rgb();
         let Some(reference) = self.reference.as_ref() else {
+            let encoded = self
+                .estimator
+                .encode(&image, &k)
+                .map_err(|e| net_err(frame.index, e))?;
             self.reference = Some(Reference {
                 index: frame.index,
-                image,
+                encoded,
                 intrinsics: k,
                 world_from_cam_gt: frame.world_from_cam,
             });
@@ -311,9 +316,13 @@ impl Odometry for LearnedOdometry {
                 ),
             });
         }
+        let encoded = self
+            .estimator
+            .encode(&image, &k)
+            .map_err(|e| net_err(frame.index, e))?;
         let pair = self
             .estimator
-            .estimate_images(&reference.image, &image, &k0)
+            .estimate_encoded(&reference.encoded, &encoded)
             .map_err(|e| net_err(frame.index, e))?;
         let parallax = median_magnitude(&pair.flow);
         let ref_index = reference.index;
@@ -360,7 +369,7 @@ impl Odometry for LearnedOdometry {
         self.last = Some(pair);
         self.reference = Some(Reference {
             index: frame.index,
-            image,
+            encoded,
             intrinsics: k,
             world_from_cam_gt: frame.world_from_cam,
         });

@@ -64,6 +64,12 @@ pub struct Args {
     /// Threads (default: all cores).
     #[arg(long)]
     threads: Option<usize>,
+    /// Layered (FlyingChairs-style) flow-only pairs per step, at the VO size.
+    #[arg(long, default_value_t = 0)]
+    layered: usize,
+    /// Start from these weights (fine-tuning: fresh optimiser and schedule).
+    #[arg(long, conflicts_with = "resume")]
+    init: Option<PathBuf>,
     /// Number of training worlds (seeds 0..N).
     #[arg(long, default_value_t = 6)]
     worlds: u64,
@@ -118,13 +124,18 @@ pub fn run(args: Args) -> Result<()> {
             seed: args.seed,
             ..TrainConfig::default()
         };
-        Trainer::new(&model, &cfg, &device)?
+        match &args.init {
+            Some(w) => Trainer::init_from(w, &model, &cfg, &device)
+                .with_context(|| format!("--init {}", w.display()))?,
+            None => Trainer::new(&model, &cfg, &device)?,
+        }
     };
     let data_cfg = SynthDataConfig {
         seed: trainer.config().seed,
         train_worlds: (0..args.worlds).collect(),
         sizes: parse_sizes(&args.sizes)?,
         pairs: args.batch,
+        layered_pairs: args.layered,
         places: args.places,
         views: args.views,
         ..SynthDataConfig::default()
