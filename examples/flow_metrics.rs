@@ -6,7 +6,8 @@
 //! ```
 //!
 //! Prints, each next to its trivial baseline:
-//! - flow EPE on held-out synthetic pairs (worlds never used in training; zero-flow EPE) and on
+//! - flow EPE on held-out synthetic pairs (worlds never used in training; zero-flow EPE), on
+//!   FlyingChairs-style layered pairs textured by those worlds, and on
 //!   the two FlyingChairs pairs of `../shared/data/flow/flyingchairs` (zero-flow 6.05 / 4.51 px);
 //! - relative-pose rotation error and translation-direction error (degrees) on the held-out
 //!   synthetic pairs and on consecutive frames of `../shared/data/kitti/00-first100`, for the
@@ -225,6 +226,47 @@ fn synth(est: &Estimator, n: usize) -> Result<()> {
     Ok(())
 }
 
+/// EPE on FlyingChairs-style layered pairs textured with the held-out worlds.
+fn layered(est: &Estimator, n: usize) -> Result<()> {
+    use rand::SeedableRng;
+    let cfg = SynthDataConfig::default();
+    let worlds: Vec<_> = cfg
+        .eval_worlds
+        .iter()
+        .map(|&s| std::sync::Arc::new(flowloop::synth::World::new(s)))
+        .collect();
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(0x1a7e);
+    let [w, h] = cfg.eval_size;
+    let k = PinholeIntrinsics::new(
+        f64::from(w) / 2.0,
+        f64::from(w) / 2.0,
+        f64::from(w) / 2.0,
+        f64::from(h) / 2.0,
+        w,
+        h,
+    )?;
+    let (mut epe, mut zepe) = (0.0, 0.0);
+    for _ in 0..n {
+        let p = flowloop::heads::layered_pair(&worlds, &mut rng, w, h).context("layered pair")?;
+        let out = est.estimate_images(&p.img0, &p.img1, &k)?;
+        epe += out.flow.epe(&p.flow, None).unwrap_or(f64::NAN);
+        zepe += FlowField::zeros(p.flow.width, p.flow.height)
+            .epe(&p.flow, None)
+            .unwrap_or(f64::NAN);
+    }
+    let nf = n.max(1) as f64;
+    println!(
+        "held-out layered (FlyingChairs-style) pairs: {n} pairs {w}x{h} textured by worlds {:?}",
+        cfg.eval_worlds
+    );
+    println!(
+        "  flow EPE {:.3} px (zero flow {:.3} px)",
+        epe / nf,
+        zepe / nf
+    );
+    Ok(())
+}
+
 fn kitti(est: &Estimator, frames: usize) -> Result<()> {
     let dir = data_root().join("kitti/00-first100");
     let seq = KittiSequence::open(&dir, 0)?;
@@ -233,11 +275,18 @@ fn kitti(est: &Estimator, frames: usize) -> Result<()> {
     let (mut head, mut flow, mut ident) = Default::default();
     let (head, flow, ident): (&mut PoseStats, &mut PoseStats, &mut PoseStats) =
         (&mut head, &mut flow, &mut ident);
+    let mut mean_mag = 0.0;
     let t = Instant::now();
     for i in 1..frames_v.len() {
         let (f0, f1) = (&frames_v[i - 1], &frames_v[i]);
         let g = gt[i - 1].inverse() * gt[i];
         let out = est.estimate(f0, f1)?;
+        let d = &out.flow.data;
+        mean_mag += d
+            .chunks_exact(2)
+            .map(|uv| f64::from(uv[0].hypot(uv[1])))
+            .sum::<f64>()
+            / (d.len() / 2).max(1) as f64;
         head.add(Some(&out.cam0_from_cam1), &g);
         flow.add(flow_pose(&out.flow, &f0.intrinsics, i as u64).as_ref(), &g);
         ident.add(
@@ -250,10 +299,11 @@ fn kitti(est: &Estimator, frames: usize) -> Result<()> {
     }
     let n = frames_v.len().saturating_sub(1).max(1) as f64;
     println!(
-        "KITTI 00 frames 0..{} ({} consecutive pairs), {:.2} s/pair",
+        "KITTI 00 frames 0..{} ({} consecutive pairs), {:.2} s/pair, mean predicted |flow| {:.2} px",
         frames_v.len(),
         n,
-        t.elapsed().as_secs_f64() / n
+        t.elapsed().as_secs_f64() / n,
+        mean_mag / n
     );
     println!("{}", head.line("head motion"));
     println!("{}", flow.line("5-point on predicted flow"));
@@ -286,6 +336,7 @@ fn main() -> Result<()> {
         est = est.with_threads(t)?;
     }
     synth(&est, o.synth_pairs)?;
+    layered(&est, o.synth_pairs)?;
     println!("FlyingChairs (full resolution 512x384, padded):");
     chairs(&est)?;
     let mut kest = Estimator::new(net, &dev);

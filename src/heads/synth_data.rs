@@ -11,6 +11,7 @@
 //!   the place index.
 //! - **Layered pairs** (optional, `layered_pairs` per step): FlyingChairs-style flow-only pairs
 //!   ([`layered_pair`]) textured with views of the training worlds.
+//! - **Grey pairs** (optional, probability `grayscale` per pair): both frames converted to luma.
 //! - **Held-out pairs**: the same generator on worlds never used for training.
 //!
 //! Everything is a function of `(seed, step)`: the batch of step `k` is the same in a resumed run.
@@ -44,6 +45,10 @@ pub struct SynthDataConfig {
     /// of the training worlds.
     #[serde(default)]
     pub layered_pairs: usize,
+    /// Probability that a pair (VO or layered) is converted to grey (luma in all three
+    /// channels), as KITTI odometry's `image_0`/`image_1` cameras are.
+    #[serde(default)]
+    pub grayscale: f64,
     /// Places per place batch (0: no place loss).
     pub places: usize,
     /// Views per place.
@@ -70,6 +75,7 @@ impl Default for SynthDataConfig {
             sizes: vec![[160, 120]],
             pairs: 4,
             layered_pairs: 0,
+            grayscale: 0.0,
             places: 4,
             views: 3,
             place_size: [128, 96],
@@ -134,6 +140,15 @@ fn jitter(rng: &mut ChaCha8Rng, rot_deg: f64, trans_m: f64) -> Se3 {
     let w = Vec3::new(s(&nr), s(&nr), s(&nr));
     let t = Vec3::new(s(&nt), s(&nt) * 0.3, s(&nt));
     Se3::new(so3_exp(&w), t)
+}
+
+/// Replaces every pixel by its luma (Rec. 601) in all three channels.
+fn to_grey(img: &mut image::RgbImage) {
+    for p in img.pixels_mut() {
+        let y = 0.299 * f32::from(p[0]) + 0.587 * f32::from(p[1]) + 0.114 * f32::from(p[2]);
+        let y = y.round().clamp(0.0, 255.0) as u8;
+        *p = image::Rgb([y, y, y]);
+    }
 }
 
 fn camera(w: u32, h: u32) -> PinholeIntrinsics {
@@ -293,11 +308,30 @@ impl TrainingData for SynthData {
             .collect::<Option<Vec<_>>>()
             .ok_or_else(|| data_err("cannot build a layered pair"))?;
         let places = self.places(&mut rng);
-        Ok(Batch {
+        let mut batch = Batch {
             pairs,
             flow_pairs,
             places,
-        })
+        };
+        if self.cfg.grayscale > 0.0 {
+            let imgs = batch
+                .pairs
+                .iter_mut()
+                .map(|p| (&mut p.img0, &mut p.img1))
+                .chain(
+                    batch
+                        .flow_pairs
+                        .iter_mut()
+                        .map(|p| (&mut p.img0, &mut p.img1)),
+                );
+            for (a, b) in imgs {
+                if rng.random::<f64>() < self.cfg.grayscale {
+                    to_grey(a);
+                    to_grey(b);
+                }
+            }
+        }
+        Ok(batch)
     }
 
     fn eval_pairs(&mut self) -> Result<Vec<PairSample>, FlowError> {
@@ -320,5 +354,58 @@ impl TrainingData for SynthData {
             .collect();
         self.eval_cache = Some(v.clone());
         Ok(v)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn small(grayscale: f64) -> SynthDataConfig {
+        SynthDataConfig {
+            train_worlds: vec![2],
+            eval_worlds: vec![],
+            sizes: vec![[64, 48]],
+            pairs: 2,
+            layered_pairs: 2,
+            grayscale,
+            places: 2,
+            views: 2,
+            place_size: [32, 24],
+            route_frames: 40,
+            ..SynthDataConfig::default()
+        }
+    }
+
+    fn grey(img: &image::RgbImage) -> bool {
+        img.pixels().all(|p| p[0] == p[1] && p[1] == p[2])
+    }
+
+    #[test]
+    fn batches_hold_layered_and_grey_pairs_as_configured() {
+        let mut colour = SynthData::new(small(0.0)).unwrap();
+        let b = colour.batch(3).unwrap();
+        assert_eq!((b.pairs.len(), b.flow_pairs.len()), (2, 2));
+        assert_eq!(b.places.images.len(), 4);
+        for p in &b.flow_pairs {
+            assert_eq!(p.img0.dimensions(), (64, 48));
+            assert_eq!((p.flow.width, p.flow.height), (64, 48));
+        }
+        assert!(b.pairs.iter().all(|p| !grey(&p.img0)));
+        // The same step gives the same batch.
+        let again = colour.batch(3).unwrap();
+        assert_eq!(b.flow_pairs[1].flow.data, again.flow_pairs[1].flow.data);
+        let mut all_grey = SynthData::new(small(1.0)).unwrap();
+        let g = all_grey.batch(3).unwrap();
+        for (a, b) in g
+            .pairs
+            .iter()
+            .map(|p| (&p.img0, &p.img1))
+            .chain(g.flow_pairs.iter().map(|p| (&p.img0, &p.img1)))
+        {
+            assert!(grey(a) && grey(b));
+        }
+        // The place images are left in colour.
+        assert!(g.places.images.iter().any(|i| !grey(i)));
     }
 }

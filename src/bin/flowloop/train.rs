@@ -67,6 +67,9 @@ pub struct Args {
     /// Layered (FlyingChairs-style) flow-only pairs per step, at the VO size.
     #[arg(long, default_value_t = 0)]
     layered: usize,
+    /// Probability that a training pair is converted to grey (as KITTI's grayscale cameras).
+    #[arg(long, default_value_t = 0.0)]
+    grayscale: f64,
     /// Start from these weights (fine-tuning: fresh optimiser and schedule).
     #[arg(long, conflicts_with = "resume")]
     init: Option<PathBuf>,
@@ -136,6 +139,7 @@ pub fn run(args: Args) -> Result<()> {
         sizes: parse_sizes(&args.sizes)?,
         pairs: args.batch,
         layered_pairs: args.layered,
+        grayscale: args.grayscale,
         places: args.places,
         views: args.views,
         ..SynthDataConfig::default()
