@@ -54,6 +54,20 @@ fn constant_net(cfg: &ModelConfig, dev: &Device) -> DualTaskNet {
 
 type Setup = (usize, DualTaskNet, Tensor, Tensor, Tensor);
 
+/// A 90-degree camera for `h x w` frames.
+fn camera(h: usize, w: usize) -> flowloop::geometry::PinholeIntrinsics {
+    let (fw, fh) = (w as f64, h as f64);
+    flowloop::geometry::PinholeIntrinsics::new(
+        fw / 2.0,
+        fw / 2.0,
+        fw / 2.0,
+        fh / 2.0,
+        w as u32,
+        h as u32,
+    )
+    .expect("camera")
+}
+
 /// A constant-weight network of `preset` and two random `h x w` frames with their intrinsics.
 fn setup(preset: &str, h: usize, w: usize) -> Setup {
     let dev = Device::Cpu;
@@ -61,16 +75,9 @@ fn setup(preset: &str, h: usize, w: usize) -> Setup {
     let net = constant_net(&cfg, &dev);
     let img0 = Tensor::randn(0f32, 0.5, (1, 3, h, w), &dev).expect("randn");
     let img1 = Tensor::randn(0f32, 0.5, (1, 3, h, w), &dev).expect("randn");
-    let k = flowloop::geometry::PinholeIntrinsics::new(
-        w as f64 / 2.0,
-        w as f64 / 2.0,
-        w as f64 / 2.0,
-        h as f64 / 2.0,
-        w as u32,
-        h as u32,
-    )
-    .expect("camera");
-    let intr = net.intrinsics_input(&[k], h, w, &dev).expect("intrinsics");
+    let intr = net
+        .intrinsics_input(&[camera(h, w)], h, w, &dev)
+        .expect("intrinsics");
     (cfg.flow.decoder.iters, net, img0, img1, intr)
 }
 
@@ -322,15 +329,7 @@ fn sequence_throughput() {
             flowloop::heads::Estimator::new(constant_net(&cfg, &Device::Cpu), &Device::Cpu)
                 .with_threads(1)
                 .expect("pool");
-        let k = flowloop::geometry::PinholeIntrinsics::new(
-            w as f64 / 2.0,
-            w as f64 / 2.0,
-            w as f64 / 2.0,
-            h as f64 / 2.0,
-            w as u32,
-            h as u32,
-        )
-        .expect("camera");
+        let k = camera(h, w);
         let frames: Vec<image::RgbImage> = (0..41u32)
             .map(|i| {
                 image::RgbImage::from_fn(w as u32, h as u32, |x, y| {

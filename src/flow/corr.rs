@@ -305,14 +305,7 @@ mod tests {
                 let a = pyr.lookup_direct(&coords, radius, levels).unwrap();
                 let b = pyr.lookup_composed(&coords, radius, levels).unwrap();
                 assert_eq!(a.dims(), b.dims());
-                let d = (a - b)
-                    .unwrap()
-                    .abs()
-                    .unwrap()
-                    .max_all()
-                    .unwrap()
-                    .to_scalar::<f32>()
-                    .unwrap();
+                let d = crate::flow::nn::max_abs_diff(&a, &b);
                 assert!(d < 1e-5, "radius {radius}, levels {levels}: {d}");
             }
         }
@@ -332,14 +325,7 @@ mod tests {
         assert_eq!(f.num_levels(), a.num_levels());
         for ((x, xh, xw), (y, yh, yw)) in a.levels.iter().zip(&f.levels) {
             assert_eq!((xh, xw), (yh, yw));
-            let d = (x - y)
-                .unwrap()
-                .abs()
-                .unwrap()
-                .max_all()
-                .unwrap()
-                .to_scalar::<f32>()
-                .unwrap();
+            let d = crate::flow::nn::max_abs_diff(x, y);
             assert!(d < 1e-5, "level {xh}x{xw}: {d}");
         }
     }

@@ -217,14 +217,7 @@ mod tests {
         let a = convex_upsample(&flow, &mask).unwrap();
         let b = super::super::decoder::convex_upsample_composed(&flow, &mask).unwrap();
         assert_eq!(a.dims(), b.dims());
-        let d = (a - b)
-            .unwrap()
-            .abs()
-            .unwrap()
-            .max_all()
-            .unwrap()
-            .to_scalar::<f32>()
-            .unwrap();
+        let d = crate::flow::nn::max_abs_diff(&a, &b);
         assert!(d < 1e-4, "max difference {d}");
     }
 }

@@ -379,6 +379,16 @@ pub(crate) fn attention(q: &Tensor, k: &Tensor, v: &Tensor, heads: usize) -> Res
         .reshape((b, nq, c))
 }
 
+/// Largest absolute element-wise difference of two tensors of one shape (tests).
+#[cfg(test)]
+pub(crate) fn max_abs_diff(a: &Tensor, b: &Tensor) -> f32 {
+    a.sub(b)
+        .and_then(|d| d.abs())
+        .and_then(|d| d.max_all())
+        .and_then(|d| d.to_scalar::<f32>())
+        .unwrap_or(f32::INFINITY)
+}
+
 /// Splits `[B, H, W, C]` into non-overlapping `wh x ww` windows after zero-padding `H` and `W`
 /// up to multiples of the window: returns `[B * nh * nw, wh * ww, C]` and the padded size.
 pub(crate) fn window_partition(
@@ -628,14 +638,7 @@ mod tests {
             .unwrap()
             .broadcast_add(&b.reshape((1, 3, 1, 1)).unwrap())
             .unwrap();
-        let d = (ours - reference)
-            .unwrap()
-            .abs()
-            .unwrap()
-            .max_all()
-            .unwrap()
-            .to_scalar::<f32>()
-            .unwrap();
+        let d = crate::flow::nn::max_abs_diff(&ours, &reference);
         assert!(d < 1e-5, "{d}");
     }
 
