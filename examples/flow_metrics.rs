@@ -152,14 +152,7 @@ fn chairs(est: &Estimator) -> Result<()> {
         let (i0, i1) = (read("img0")?, read("img1")?);
         let gt = read_flo(&dir.join(format!("{id}-gt.flo")))?;
         let (w, h) = i0.dimensions();
-        let k = PinholeIntrinsics::new(
-            f64::from(w) / 2.0,
-            f64::from(w) / 2.0,
-            f64::from(w) / 2.0,
-            f64::from(h) / 2.0,
-            w,
-            h,
-        )?;
+        let k = flowloop::synth::intrinsics_for(w, h, 90.0);
         let t = Instant::now();
         let out = est.estimate_images(&i0, &i1, &k)?;
         let zero = FlowField::zeros(gt.width, gt.height);
@@ -237,14 +230,7 @@ fn layered(est: &Estimator, n: usize) -> Result<()> {
         .collect();
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(0x1a7e);
     let [w, h] = cfg.eval_size;
-    let k = PinholeIntrinsics::new(
-        f64::from(w) / 2.0,
-        f64::from(w) / 2.0,
-        f64::from(w) / 2.0,
-        f64::from(h) / 2.0,
-        w,
-        h,
-    )?;
+    let k = flowloop::synth::intrinsics_for(w, h, 90.0);
     let (mut epe, mut zepe) = (0.0, 0.0);
     for _ in 0..n {
         let p = flowloop::heads::layered_pair(&worlds, &mut rng, w, h).context("layered pair")?;

@@ -372,10 +372,7 @@ impl Trainer {
             path: path.to_path_buf(),
             message: m,
         };
-        let bytes = std::fs::read(path).map_err(|e| FlowError::Io {
-            path: path.to_path_buf(),
-            source: e,
-        })?;
+        let bytes = read_file(path)?;
         // Validates the stored configuration against `model`.
         DualTaskNet::from_safetensors_bytes(&bytes, path, Some(model), device)?;
         let tensors = candle_core::safetensors::load_buffer(&bytes, device)
@@ -397,10 +394,7 @@ impl Trainer {
             path: path.to_path_buf(),
             message: m,
         };
-        let bytes = std::fs::read(path).map_err(|e| FlowError::Io {
-            path: path.to_path_buf(),
-            source: e,
-        })?;
+        let bytes = read_file(path)?;
         let (_, meta) = safetensors::SafeTensors::read_metadata(&bytes)
             .map_err(|e| werr(format!("cannot read safetensors header: {e}")))?;
         let json = meta
@@ -714,6 +708,13 @@ pub(crate) fn evaluate_net(
         r.trans_dir_deg /= n_t as f64;
     }
     Ok(r)
+}
+
+fn read_file(path: &Path) -> Result<Vec<u8>, FlowError> {
+    std::fs::read(path).map_err(|e| FlowError::Io {
+        path: path.to_path_buf(),
+        source: e,
+    })
 }
 
 fn to_json<T: Serialize>(v: &T, path: &Path) -> Result<String, FlowError> {
