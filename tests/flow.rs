@@ -610,3 +610,103 @@ fn flow_only_pairs_add_to_the_flow_loss_and_not_to_the_pose_loss() {
         .to_string();
     assert!(err.contains("pair 2"), "{err}");
 }
+
+/// The parameters of `tr` by name, as flat vectors.
+fn parameter_values(tr: &Trainer) -> Vec<(String, Vec<f32>)> {
+    tr.params()
+        .vars()
+        .into_iter()
+        .map(|(n, v)| {
+            (
+                n,
+                v.as_tensor()
+                    .flatten_all()
+                    .unwrap()
+                    .to_vec1::<f32>()
+                    .unwrap(),
+            )
+        })
+        .collect()
+}
+
+/// Names of the parameters whose values differ between `a` and `b`.
+fn changed(a: &[(String, Vec<f32>)], b: &[(String, Vec<f32>)]) -> Vec<String> {
+    a.iter()
+        .zip(b)
+        .filter(|((_, x), (_, y))| x != y)
+        .map(|((n, _), _)| n.clone())
+        .collect()
+}
+
+#[test]
+fn isolated_heads_keep_the_flow_and_the_head_losses_apart() {
+    let model = small_model();
+    let cfg = TrainConfig {
+        isolate_heads: true,
+        ..train_config()
+    };
+    let full = batch();
+    // A flow-only step (flow pairs, no VO pair, no place) moves backbone parameters only.
+    let flow_only = Batch {
+        pairs: Vec::new(),
+        flow_pairs: full
+            .pairs
+            .iter()
+            .map(|p| flowloop::heads::FlowSample {
+                img0: p.img0.clone(),
+                img1: p.img1.clone(),
+                flow: p.flow.clone(),
+            })
+            .collect(),
+        places: PlaceBatch::default(),
+    };
+    let mut tr = Trainer::new(&model, &cfg, &Device::Cpu).unwrap();
+    let before = parameter_values(&tr);
+    let l = tr.train_on(&flow_only).unwrap();
+    assert!(l.flow > 0.0 && l.pose == 0.0 && l.vpr == 0.0, "{l:?}");
+    let moved = changed(&before, &parameter_values(&tr));
+    let heads: Vec<&String> = moved.iter().filter(|n| n.starts_with("head.")).collect();
+    assert!(heads.is_empty(), "a flow-only step changed {heads:?}");
+    let n_flow = before
+        .iter()
+        .filter(|(n, _)| n.starts_with("flow."))
+        .count();
+    assert!(
+        moved.len() * 10 >= n_flow * 9,
+        "a flow-only step changed only {} of {n_flow} backbone parameters",
+        moved.len()
+    );
+    // A pose + place step (flow weight 0) moves head parameters only.
+    let cfg = TrainConfig {
+        weights: [0.0, 1.0, 1.0],
+        ..cfg
+    };
+    let mut tr = Trainer::new(&model, &cfg, &Device::Cpu).unwrap();
+    let before = parameter_values(&tr);
+    let l = tr.train_on(&full).unwrap();
+    assert!(l.pose > 0.0 && l.vpr > 0.0, "{l:?}");
+    let moved = changed(&before, &parameter_values(&tr));
+    let backbone: Vec<&String> = moved.iter().filter(|n| n.starts_with("flow.")).collect();
+    assert!(
+        backbone.is_empty(),
+        "a pose/place step changed {backbone:?}"
+    );
+    let n_head = before
+        .iter()
+        .filter(|(n, _)| n.starts_with("head."))
+        .count();
+    assert_eq!(moved.len(), n_head, "every head parameter moves: {moved:?}");
+    // Without isolation the same step reaches the backbone (the test can fail).
+    let cfg = TrainConfig {
+        isolate_heads: false,
+        ..cfg
+    };
+    let mut tr = Trainer::new(&model, &cfg, &Device::Cpu).unwrap();
+    let before = parameter_values(&tr);
+    tr.train_on(&full).unwrap();
+    let moved = changed(&before, &parameter_values(&tr));
+    assert!(
+        moved.iter().any(|n| n.starts_with("flow.encoder")),
+        "{moved:?}"
+    );
+}

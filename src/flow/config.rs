@@ -247,7 +247,7 @@ impl FlowConfig {
                     },
                 ],
                 feature_dim: 32,
-                separate_context: false,
+                separate_context: true,
             },
             cost: CostConfig {
                 patch: 8,
@@ -274,7 +274,7 @@ impl FlowConfig {
                 memory_sr: 1,
                 heads: 1,
                 hidden_dim: 24,
-                input_dim: 16,
+                input_dim: 24,
                 motion_corr: vec![32],
                 motion_flow: vec![16],
                 motion_dim: 24,

@@ -10,6 +10,20 @@
 
 use candle_core::{DType, Result, Tensor};
 
+/// 2x2 average pooling of `[B, C, h, w]` that drops a trailing odd row or column, as
+/// `avg_pool2d(2)` does, but crops first. candle 0.11's `avg_pool2d` backward pass is
+/// `upsample_nearest2d` of the output gradient, which on an odd side spreads it over the wrong
+/// rows (a finite-difference check of the lookup had relative error 1.9); on even sides it is
+/// exact. The forward values are identical.
+pub(crate) fn avg_pool2x2(x: &Tensor) -> Result<Tensor> {
+    let (_, _, h, w) = x.dims4()?;
+    let (he, we) = (h & !1, w & !1);
+    if he == h && we == w {
+        return x.avg_pool2d(2);
+    }
+    x.narrow(2, 0, he)?.narrow(3, 0, we)?.avg_pool2d(2)
+}
+
 /// All-pairs correlation: `f0` is `[B, C, h, w]`, `f1` `[B, C, h1, w1]`; returns
 /// `[B*h*w, 1, h1, w1]`.
 pub(crate) fn all_pairs_correlation(f0: &Tensor, f1: &Tensor) -> Result<Tensor> {
@@ -42,7 +56,7 @@ impl CorrPyramid {
             if hh < 2 || ww < 2 {
                 break;
             }
-            cur = cur.avg_pool2d(2)?;
+            cur = avg_pool2x2(&cur)?;
             hh /= 2;
             ww /= 2;
             out.push((cur.reshape((n, hh * ww))?, hh, ww));
@@ -69,7 +83,7 @@ impl CorrPyramid {
             if hh < 2 || ww < 2 {
                 break;
             }
-            f = f.avg_pool2d(2)?;
+            f = avg_pool2x2(&f)?;
             hh /= 2;
             ww /= 2;
             out.push((
@@ -327,6 +341,80 @@ mod tests {
             assert_eq!((xh, xw), (yh, yw));
             let d = crate::flow::nn::max_abs_diff(x, y);
             assert!(d < 1e-5, "level {xh}x{xw}: {d}");
+        }
+    }
+
+    /// `sum(R * lookup)` of the pyramid built from features `f0`, `f1` (f64), for a fixed
+    /// random weighting `R` and fixed coordinates.
+    fn lookup_objective(f0: &Tensor, f1: &Tensor, coords: &[f32], r: &Tensor) -> Tensor {
+        let corr = all_pairs_correlation(f0, f1).unwrap();
+        let pyr = CorrPyramid::from_features(f0, f1, &corr, 3).unwrap();
+        let out = pyr.lookup(coords, 2, 3).unwrap();
+        (out * r).unwrap().sum_all().unwrap()
+    }
+
+    /// The analytic gradient of the lookup through the correlation pyramid with respect to
+    /// both frames' features equals central finite differences (f64), on even and odd sides
+    /// (candle 0.11's `avg_pool2d` backward is wrong on odd sides; `avg_pool2x2` crops first).
+    #[test]
+    fn lookup_gradient_matches_finite_differences_on_odd_and_even_sides() {
+        use candle_core::Var;
+        let dev = Device::Cpu;
+        for (h, w) in [(6, 4), (5, 4), (5, 7), (4, 3)] {
+            let c = 3;
+            let f0 =
+                Var::from_tensor(&Tensor::randn(0f64, 1.0, (1, c, h, w), &dev).unwrap()).unwrap();
+            let f1 =
+                Var::from_tensor(&Tensor::randn(0f64, 1.0, (1, c, h, w), &dev).unwrap()).unwrap();
+            let n = h * w;
+            let coords: Vec<f32> = (0..n)
+                .flat_map(|i| {
+                    let (x, y) = ((i % w) as f32, (i / w) as f32);
+                    [
+                        x + 0.3 + 0.1 * (i % 3) as f32,
+                        y - 0.4 + 0.2 * (i % 2) as f32,
+                    ]
+                })
+                .collect();
+            let r = Tensor::randn(0f64, 1.0, (n, 3 * 25), &dev).unwrap();
+            let obj = lookup_objective(f0.as_tensor(), f1.as_tensor(), &coords, &r);
+            let grads = obj.backward().unwrap();
+            for (name, var, other) in [("f0", &f0, &f1), ("f1", &f1, &f0)] {
+                let g = grads
+                    .get(var.as_tensor())
+                    .unwrap()
+                    .flatten_all()
+                    .unwrap()
+                    .to_vec1::<f64>()
+                    .unwrap();
+                let base = var
+                    .as_tensor()
+                    .flatten_all()
+                    .unwrap()
+                    .to_vec1::<f64>()
+                    .unwrap();
+                let eps = 1e-6;
+                let mut max_err = 0.0f64;
+                let mut max_g = 0.0f64;
+                for k in 0..base.len() {
+                    let mut eval = |d: f64| {
+                        let mut v = base.clone();
+                        v[k] += d;
+                        let t = Tensor::from_vec(v, (1, c, h, w), &dev).unwrap();
+                        let o = if name == "f0" {
+                            lookup_objective(&t, other.as_tensor(), &coords, &r)
+                        } else {
+                            lookup_objective(other.as_tensor(), &t, &coords, &r)
+                        };
+                        o.to_scalar::<f64>().unwrap()
+                    };
+                    let fd = (eval(eps) - eval(-eps)) / (2.0 * eps);
+                    max_err = max_err.max((fd - g[k]).abs());
+                    max_g = max_g.max(fd.abs());
+                }
+                let rel = max_err / max_g.max(1e-12);
+                assert!(rel < 1e-6, "{h}x{w} d/d{name}: relative error {rel:.3e}");
+            }
         }
     }
 

@@ -460,6 +460,71 @@ mod tests {
     use super::*;
     use candle_core::{DType, Device};
 
+    /// The differentiable convex upsampling has the gradient of central finite differences
+    /// (f64) with respect to both the flow and the mask logits.
+    #[test]
+    fn convex_upsampling_gradient_matches_finite_differences() {
+        use candle_core::Var;
+        let dev = Device::Cpu;
+        let (h, w) = (3, 2);
+        let flow =
+            Var::from_tensor(&Tensor::randn(0f64, 1.0, (1, 2, h, w), &dev).unwrap()).unwrap();
+        let mask =
+            Var::from_tensor(&Tensor::randn(0f64, 1.0, (1, 576, h, w), &dev).unwrap()).unwrap();
+        let r = Tensor::randn(0f64, 1.0, (1, 2, 8 * h, 8 * w), &dev).unwrap();
+        let obj = |f: &Tensor, m: &Tensor| {
+            (convex_upsample_composed(f, m).unwrap() * &r)
+                .unwrap()
+                .sum_all()
+                .unwrap()
+                .to_scalar::<f64>()
+                .unwrap()
+        };
+        let grads = (convex_upsample_composed(flow.as_tensor(), mask.as_tensor()).unwrap() * &r)
+            .unwrap()
+            .sum_all()
+            .unwrap()
+            .backward()
+            .unwrap();
+        for (is_flow, var) in [(true, &flow), (false, &mask)] {
+            let g = grads
+                .get(var.as_tensor())
+                .unwrap()
+                .flatten_all()
+                .unwrap()
+                .to_vec1::<f64>()
+                .unwrap();
+            let base = var
+                .as_tensor()
+                .flatten_all()
+                .unwrap()
+                .to_vec1::<f64>()
+                .unwrap();
+            let shape = var.as_tensor().shape().clone();
+            let eps = 1e-6;
+            let (mut max_err, mut max_g) = (0.0f64, 0.0f64);
+            // Every flow entry; every 7th mask logit (576 x 6 of them).
+            let step = if is_flow { 1 } else { 7 };
+            for k in (0..base.len()).step_by(step) {
+                let mut at = |d: f64| {
+                    let mut v = base.clone();
+                    v[k] += d;
+                    let t = Tensor::from_vec(v, &shape, &dev).unwrap();
+                    if is_flow {
+                        obj(&t, mask.as_tensor())
+                    } else {
+                        obj(flow.as_tensor(), &t)
+                    }
+                };
+                let fd = (at(eps) - at(-eps)) / (2.0 * eps);
+                max_err = max_err.max((fd - g[k]).abs());
+                max_g = max_g.max(fd.abs());
+            }
+            let rel = max_err / max_g.max(1e-12);
+            assert!(rel < 1e-6, "flow={is_flow}: relative error {rel:.3e}");
+        }
+    }
+
     #[test]
     fn convex_upsampling_of_constant_flow_is_constant() {
         let dev = Device::Cpu;

@@ -48,6 +48,61 @@ pub fn sequence_loss(
     }
 }
 
+/// The sequence loss with each pair normalised: for prediction `i` of `n` and pair `b`,
+/// `gamma^(n-i-1) * sum(valid |p - gt|_1) / (2 max(sum(valid), 1) max(m_b, 1))`, with `m_b`
+/// the pair's mean ground-truth displacement `|gt|_2` over its valid pixels, averaged over the
+/// batch. A pair without valid pixels contributes 0. `valid` is `[B, 1, H, W]` of 0/1.
+///
+/// # Errors
+/// Candle errors (mismatched shapes), or an empty prediction list.
+pub fn normalised_sequence_loss(
+    predictions: &[Tensor],
+    gt: &Tensor,
+    valid: &Tensor,
+    gamma: f64,
+) -> Result<Tensor> {
+    let n = predictions.len();
+    if n == 0 {
+        candle_core::bail!("normalised_sequence_loss: no predictions");
+    }
+    let b = gt.dim(0)?;
+    // Per pair: number of valid pixels and mean displacement there.
+    let count = valid.flatten_from(1)?.sum(1)?; // [B]
+    let mag = gt.sqr()?.sum_keepdim(1)?.sqrt()?.broadcast_mul(valid)?;
+    let count_v = count.to_vec1::<f32>()?;
+    let mag_v = mag.flatten_from(1)?.sum(1)?.to_vec1::<f32>()?;
+    let inv: Vec<f32> = count_v
+        .iter()
+        .zip(&mag_v)
+        .map(|(&c, &m)| {
+            if c < 0.5 {
+                0.0
+            } else {
+                1.0 / (2.0 * c * (m / c).max(1.0))
+            }
+        })
+        .collect();
+    let inv = Tensor::from_vec(inv, b, gt.device())?.to_dtype(gt.dtype())?;
+    let mut total: Option<Tensor> = None;
+    for (i, p) in predictions.iter().enumerate() {
+        let wgt = gamma.powi((n - i - 1) as i32) / b as f64;
+        let d = (p - gt)?
+            .abs()?
+            .broadcast_mul(valid)?
+            .flatten_from(1)?
+            .sum(1)?;
+        let term = ((d * &inv)?.sum_all()? * wgt)?;
+        total = Some(match total {
+            None => term,
+            Some(t) => (t + term)?,
+        });
+    }
+    match total {
+        Some(t) => Ok(t),
+        None => candle_core::bail!("normalised_sequence_loss: no predictions"),
+    }
+}
+
 /// Mean end-point error `mean sqrt(du^2 + dv^2)` over valid pixels of `[B, 2, H, W]` tensors.
 ///
 /// # Errors

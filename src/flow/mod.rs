@@ -42,7 +42,7 @@ mod params;
 pub use config::{
     Activation, CostConfig, DecoderConfig, EncoderConfig, FlowConfig, GruKind, StageConfig,
 };
-pub use loss::{SEQUENCE_GAMMA, end_point_error, sequence_loss};
+pub use loss::{SEQUENCE_GAMMA, end_point_error, normalised_sequence_loss, sequence_loss};
 pub use model::{EncodedImage, FlowNet, FlowOutput};
 pub use params::ParamStore;
 pub(crate) use params::{first_unused, strict_var_builder};

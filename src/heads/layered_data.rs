@@ -179,6 +179,71 @@ fn random_view(world: &World, rng: &mut ChaCha8Rng, w: u32, h: u32) -> image::Rg
     render(world, &pose, &k, cond).image
 }
 
+/// Where the textures of a layered pair come from.
+#[derive(Clone, Copy, Debug)]
+pub enum Textures<'a> {
+    /// Views rendered on demand from these worlds (exact, slow: two ray-cast views per pair).
+    Worlds(&'a [std::sync::Arc<World>]),
+    /// Random crops (and mirror images) of pre-rendered views, see [`texture_bank`]. Each view
+    /// must be at least 1.5x the pair's size on both sides.
+    Bank(&'a [image::RgbImage]),
+}
+
+impl Textures<'_> {
+    fn is_empty(&self) -> bool {
+        match self {
+            Textures::Worlds(w) => w.is_empty(),
+            Textures::Bank(b) => b.is_empty(),
+        }
+    }
+
+    /// A `w x h` texture.
+    fn view(&self, rng: &mut ChaCha8Rng, w: u32, h: u32) -> Option<image::RgbImage> {
+        match self {
+            Textures::Worlds(worlds) => {
+                let world = &worlds[rng.random_range(0..worlds.len())];
+                Some(random_view(world, rng, w, h))
+            }
+            Textures::Bank(bank) => {
+                let src = &bank[rng.random_range(0..bank.len())];
+                let (sw, sh) = src.dimensions();
+                if sw < w || sh < h {
+                    return None;
+                }
+                let x = rng.random_range(0..=sw - w);
+                let y = rng.random_range(0..=sh - h);
+                let mut crop = image::imageops::crop_imm(src, x, y, w, h).to_image();
+                if rng.random::<bool>() {
+                    image::imageops::flip_horizontal_in_place(&mut crop);
+                }
+                Some(crop)
+            }
+        }
+    }
+}
+
+/// `n` random street views of `worlds` at `w x h` (random world, pose, tilt, field of view and
+/// condition per view), deterministic for `seed`: the texture bank of [`Textures::Bank`].
+pub fn texture_bank(
+    worlds: &[std::sync::Arc<World>],
+    seed: u64,
+    n: usize,
+    w: u32,
+    h: u32,
+) -> Vec<image::RgbImage> {
+    use rand::SeedableRng;
+    if worlds.is_empty() {
+        return Vec::new();
+    }
+    let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0x7e87_ba4c);
+    (0..n)
+        .map(|_| {
+            let world = &worlds[rng.random_range(0..worlds.len())];
+            random_view(world, &mut rng, w, h)
+        })
+        .collect()
+}
+
 /// Draws one layered pair of size `w x h` whose textures are views of `worlds`.
 ///
 /// Returns `None` only if an image buffer cannot be built (zero size).
@@ -188,13 +253,44 @@ pub fn layered_pair(
     w: u32,
     h: u32,
 ) -> Option<FlowSample> {
-    if worlds.is_empty() || w == 0 || h == 0 {
+    layered_pair_from(Textures::Worlds(worlds), rng, w, h, 1.0)
+}
+
+/// [`layered_pair`] with every displacement range multiplied by `scale` (`0.5`: half the
+/// motion, closer to FlyingChairs' displacements relative to the image size).
+///
+/// Returns `None` if an image buffer cannot be built (zero size) or `scale` is not finite and
+/// positive.
+pub fn layered_pair_scaled(
+    worlds: &[std::sync::Arc<World>],
+    rng: &mut ChaCha8Rng,
+    w: u32,
+    h: u32,
+    scale: f32,
+) -> Option<FlowSample> {
+    layered_pair_from(Textures::Worlds(worlds), rng, w, h, scale)
+}
+
+/// A layered pair of size `w x h` with textures from `textures` and displacement ranges
+/// multiplied by `scale`.
+///
+/// Returns `None` if an image buffer cannot be built (zero size), `scale` is not finite and
+/// positive, or a bank view is smaller than 1.5x the pair.
+pub fn layered_pair_from(
+    textures: Textures<'_>,
+    rng: &mut ChaCha8Rng,
+    w: u32,
+    h: u32,
+    scale: f32,
+) -> Option<FlowSample> {
+    if textures.is_empty() || w == 0 || h == 0 || !(scale.is_finite() && scale > 0.0) {
         return None;
     }
     let (wf, hf) = (w as f32, h as f32);
     let (wu, hu) = (w as usize, h as usize);
     let u: f32 = rng.random();
     let disp = wf
+        * scale
         * if u < 0.4 {
             0.03
         } else if u < 0.75 {
@@ -211,9 +307,8 @@ pub fn layered_pair(
     };
     let mut layers = Vec::new();
     // Background: a view 1.5x the output size, scaled to cover the frame with margin.
-    let world = &worlds[rng.random_range(0..worlds.len())];
     let (bw, bh) = (w * 3 / 2, h * 3 / 2);
-    let bg = random_view(world, rng, bw, bh);
+    let bg = textures.view(rng, bw, bh)?;
     let s = rng.random_range(0.75..1.0f32);
     let place = similarity(
         rng.random_range(-0.1..0.1),
@@ -230,8 +325,7 @@ pub fn layered_pair(
     });
     // Foreground objects: elliptical crops of another view.
     let n = rng.random_range(1..=4);
-    let fg_world = &worlds[rng.random_range(0..worlds.len())];
-    let fg = random_view(fg_world, rng, w, h);
+    let fg = textures.view(rng, w, h)?;
     for _ in 0..n {
         let (rx, ry) = (
             rng.random_range(0.08..0.25) * wf,

@@ -32,7 +32,9 @@ mod train;
 
 pub use flops::{encoder_forward_flops, flow_forward_flops, head_forward_flops};
 pub use infer::{EncodedFrame, Estimator, PairEstimate, frame_to_tensor};
-pub use layered_data::{FlowSample, layered_pair};
+pub use layered_data::{
+    FlowSample, Textures, layered_pair, layered_pair_from, layered_pair_scaled, texture_bank,
+};
 pub use loss::{MsLossOutput, MultiSimilarity, mine_pairs, multi_similarity_loss, pose_loss};
 pub use net::{
     CONFIG_METADATA_KEY, DualTaskNet, PairOutput, intrinsics_tensor, safetensors_bytes,
@@ -40,8 +42,8 @@ pub use net::{
 };
 pub use synth_data::{SynthData, SynthDataConfig};
 pub use train::{
-    Batch, Checkpoint, EvalReport, PairSample, PlaceBatch, StepLosses, TrainConfig, Trainer,
-    TrainingData, motion_from_poses,
+    Batch, Checkpoint, EvalReport, FlowEvalReport, PairSample, PlaceBatch, StepLosses, TrainConfig,
+    Trainer, TrainingData, motion_from_poses,
 };
 
 use crate::flow::{FlowConfig, FlowError};

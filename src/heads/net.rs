@@ -271,6 +271,39 @@ impl DualTaskNet {
         self.finish(flow, e0, e1, intrinsics)
     }
 
+    /// [`DualTaskNet::forward`] with every prediction, for training. With `isolate_heads` the
+    /// pose head and the descriptor read detached inputs (flow and frame-0 features), so their
+    /// losses train the heads only and the flow loss alone trains the backbone.
+    ///
+    /// # Errors
+    /// Candle errors (shapes; sides must be multiples of 8).
+    pub fn forward_train(
+        &self,
+        img0: &Tensor,
+        img1: &Tensor,
+        intrinsics: &Tensor,
+        iters: usize,
+        isolate_heads: bool,
+    ) -> Result<PairOutput> {
+        let (flow, e0, e1) = self.flow.forward(img0, img1, iters, true)?;
+        if !isolate_heads {
+            return self.finish(flow, e0, e1, intrinsics);
+        }
+        let detached = FlowOutput {
+            predictions: flow.predictions.iter().map(Tensor::detach).collect(),
+            flow_low: flow.flow_low.detach(),
+        };
+        let descriptor0 = self.mixer.forward(&e0.features.detach())?;
+        let pose = self.pose_from_flow(&detached, intrinsics, &descriptor0)?;
+        Ok(PairOutput {
+            flow,
+            pose,
+            descriptor0,
+            encoded0: e0,
+            encoded1: e1,
+        })
+    }
+
     /// As [`DualTaskNet::forward`] from cached encodings.
     ///
     /// # Errors

@@ -16,7 +16,9 @@
 //!
 //! Everything is a function of `(seed, step)`: the batch of step `k` is the same in a resumed run.
 
-use super::layered_data::layered_pair;
+use super::layered_data::{
+    FlowSample, Textures, layered_pair_from, layered_pair_scaled, texture_bank,
+};
 use super::train::{Batch, PairSample, PlaceBatch, TrainingData};
 use crate::flow::FlowError;
 use crate::geometry::{PinholeIntrinsics, Se3, Vec3, so3_exp};
@@ -45,6 +47,19 @@ pub struct SynthDataConfig {
     /// of the training worlds.
     #[serde(default)]
     pub layered_pairs: usize,
+    /// Multiplier of the layered pairs' displacement ranges ([`layered_pair_scaled`]).
+    #[serde(default = "one")]
+    pub layered_scale: f64,
+    /// Pre-rendered views that texture the layered training pairs (random crops and mirror
+    /// images, rendered once at 1.5x the largest training size), instead of two ray-cast
+    /// views per pair; 0: render per pair. Held-out pairs are always rendered.
+    #[serde(default)]
+    pub layered_bank: usize,
+    /// VO ground truth longer than this many pixels is marked unknown (not trained on): the
+    /// lookup radius and pyramid of a small network cannot reach it. `None`: no limit.
+    /// Occluded and out-of-view pixels are always unknown.
+    #[serde(default)]
+    pub max_flow: Option<f32>,
     /// Probability that a pair (VO or layered) is converted to grey (luma in all three
     /// channels), as KITTI odometry's `image_0`/`image_1` cameras are.
     #[serde(default)]
@@ -66,6 +81,10 @@ pub struct SynthDataConfig {
     pub jitter: [f64; 2],
 }
 
+fn one() -> f64 {
+    1.0
+}
+
 impl Default for SynthDataConfig {
     fn default() -> Self {
         Self {
@@ -75,6 +94,9 @@ impl Default for SynthDataConfig {
             sizes: vec![[160, 120]],
             pairs: 4,
             layered_pairs: 0,
+            layered_scale: 1.0,
+            layered_bank: 0,
+            max_flow: None,
             grayscale: 0.0,
             places: 4,
             views: 3,
@@ -101,6 +123,9 @@ pub struct SynthData {
     eval_worlds: Vec<Arc<World>>,
     eval_routes: Vec<Route>,
     eval_cache: Option<Vec<PairSample>>,
+    eval_layered_cache: Option<Vec<FlowSample>>,
+    /// Texture bank of the layered training pairs (empty: render per pair).
+    bank: Vec<image::RgbImage>,
 }
 
 impl std::fmt::Debug for SynthData {
@@ -161,10 +186,17 @@ impl SynthData {
     /// # Errors
     /// [`FlowError::Input`] for an invalid configuration.
     pub fn new(cfg: SynthDataConfig) -> Result<Self, FlowError> {
-        if cfg.train_worlds.is_empty() || cfg.sizes.is_empty() || cfg.pairs == 0 {
-            return Err(data_err(
-                "need training worlds, sizes and at least one pair",
-            ));
+        if cfg.train_worlds.is_empty() || cfg.sizes.is_empty() {
+            return Err(data_err("need training worlds and sizes"));
+        }
+        if cfg.pairs + cfg.layered_pairs == 0 {
+            return Err(data_err("need at least one VO or layered pair per step"));
+        }
+        if !(cfg.layered_scale.is_finite() && cfg.layered_scale > 0.0) {
+            return Err(data_err(format!(
+                "layered_scale must be finite and positive, got {}",
+                cfg.layered_scale
+            )));
         }
         for s in cfg.sizes.iter().chain([&cfg.place_size, &cfg.eval_size]) {
             if s[0] % 8 != 0 || s[1] % 8 != 0 || s[0] == 0 || s[1] == 0 {
@@ -187,6 +219,13 @@ impl SynthData {
             .iter()
             .map(|&s| Arc::new(World::new(s)))
             .collect();
+        let bank = if cfg.layered_pairs > 0 && cfg.layered_bank > 0 {
+            let bw = cfg.sizes.iter().map(|s| s[0]).max().unwrap_or(0) * 3 / 2;
+            let bh = cfg.sizes.iter().map(|s| s[1]).max().unwrap_or(0) * 3 / 2;
+            texture_bank(&worlds, cfg.seed, cfg.layered_bank, bw, bh)
+        } else {
+            Vec::new()
+        };
         let routes = build_routes(&worlds, cfg.route_frames, cfg.seed)?;
         let eval_routes = build_routes(&eval_worlds, cfg.route_frames, cfg.seed ^ 0xe7a1)?;
         Ok(Self {
@@ -196,6 +235,8 @@ impl SynthData {
             eval_worlds,
             eval_routes,
             eval_cache: None,
+            eval_layered_cache: None,
+            bank,
         })
     }
 
@@ -255,10 +296,19 @@ impl SynthData {
         let v0 = render(world, &p0, &k, cond);
         let v1 = render(world, &p1, &k, cond);
         let gt = flow_between(world, &k, &p0, &v0.depth, &p1);
+        let mut flow = gt.flow;
+        let limit = self.cfg.max_flow.unwrap_or(f32::INFINITY);
+        for (i, m) in gt.mask.as_raw().iter().enumerate() {
+            let (u, v) = (flow.data[2 * i], flow.data[2 * i + 1]);
+            if *m != crate::synth::MASK_VALID || u.hypot(v) > limit {
+                flow.data[2 * i] = f32::NAN;
+                flow.data[2 * i + 1] = f32::NAN;
+            }
+        }
         PairSample {
             img0: v0.image,
             img1: v1.image,
-            flow: gt.flow,
+            flow,
             intrinsics: k,
             cam0_from_cam1: p0.inverse() * p1,
         }
@@ -304,7 +354,20 @@ impl TrainingData for SynthData {
             .map(|_| self.pair(&mut rng, &self.worlds, &self.routes, size))
             .collect();
         let flow_pairs = (0..self.cfg.layered_pairs)
-            .map(|_| layered_pair(&self.worlds, &mut rng, size[0], size[1]))
+            .map(|_| {
+                let textures = if self.bank.is_empty() {
+                    Textures::Worlds(&self.worlds)
+                } else {
+                    Textures::Bank(&self.bank)
+                };
+                layered_pair_from(
+                    textures,
+                    &mut rng,
+                    size[0],
+                    size[1],
+                    self.cfg.layered_scale as f32,
+                )
+            })
             .collect::<Option<Vec<_>>>()
             .ok_or_else(|| data_err("cannot build a layered pair"))?;
         let places = self.places(&mut rng);
@@ -353,6 +416,31 @@ impl TrainingData for SynthData {
             })
             .collect();
         self.eval_cache = Some(v.clone());
+        Ok(v)
+    }
+
+    fn eval_flow_pairs(&mut self) -> Result<Vec<FlowSample>, FlowError> {
+        if let Some(c) = &self.eval_layered_cache {
+            return Ok(c.clone());
+        }
+        if self.eval_worlds.is_empty() {
+            return Ok(Vec::new());
+        }
+        let mut rng = ChaCha8Rng::seed_from_u64(self.cfg.seed ^ 0x1a7e_5eed);
+        let [w, h] = self.cfg.eval_size;
+        let v = (0..self.cfg.eval_pairs)
+            .map(|_| {
+                layered_pair_scaled(
+                    &self.eval_worlds,
+                    &mut rng,
+                    w,
+                    h,
+                    self.cfg.layered_scale as f32,
+                )
+            })
+            .collect::<Option<Vec<_>>>()
+            .ok_or_else(|| data_err("cannot build a held-out layered pair"))?;
+        self.eval_layered_cache = Some(v.clone());
         Ok(v)
     }
 }

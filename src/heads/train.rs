@@ -15,7 +15,9 @@ use super::net::{
     CONFIG_METADATA_KEY, DualTaskNet, intrinsics_tensor, safetensors_bytes, write_atomic,
 };
 use super::{FlowSample, ModelConfig, frame_to_tensor};
-use crate::flow::{FlowError, ParamStore, SEQUENCE_GAMMA, end_point_error, sequence_loss};
+use crate::flow::{
+    FlowError, ParamStore, SEQUENCE_GAMMA, end_point_error, normalised_sequence_loss, sequence_loss,
+};
 use crate::formats::FlowField;
 use crate::geometry::{PinholeIntrinsics, Se3, Vec3, so3_log};
 use candle_core::{DType, Device, Tensor, Var};
@@ -71,6 +73,13 @@ pub trait TrainingData {
     /// # Errors
     /// A data-generation failure.
     fn eval_pairs(&mut self) -> Result<Vec<PairSample>, FlowError>;
+    /// Held-out flow-only pairs for periodic evaluation (fixed; none by default).
+    ///
+    /// # Errors
+    /// A data-generation failure.
+    fn eval_flow_pairs(&mut self) -> Result<Vec<FlowSample>, FlowError> {
+        Ok(Vec::new())
+    }
 }
 
 /// Training hyper-parameters.
@@ -99,6 +108,17 @@ pub struct TrainConfig {
     pub weights: [f64; 3],
     /// Parameter initialisation seed.
     pub seed: u64,
+    /// Keep the pose and place losses out of the shared backbone: the pose head reads a
+    /// detached flow and detached frame-0 features, and the place descriptor detached features,
+    /// so only the flow loss trains the encoder, correlation features, cost encoder and decoder.
+    #[serde(default)]
+    pub isolate_heads: bool,
+    /// Flow loss per pair: the mean L1 error over the pair's valid pixels divided by the mean
+    /// ground-truth displacement there (at least 1 px), averaged over pairs, so pairs with tens
+    /// of pixels of motion do not drown the small ones. `false`: the mean L1 error over all
+    /// pixels of the batch (invalid ones count as 0), paper A's loss.
+    #[serde(default)]
+    pub normalised_flow_loss: bool,
 }
 
 impl Default for TrainConfig {
@@ -116,6 +136,8 @@ impl Default for TrainConfig {
             iters: 4,
             weights: [1.0 / 20.0, 1.0, 1.0],
             seed: 0,
+            isolate_heads: false,
+            normalised_flow_loss: false,
         }
     }
 }
@@ -170,6 +192,17 @@ pub struct EvalReport {
     pub rot_deg: f64,
     /// Mean translation direction error (degrees), over pairs with a non-zero GT translation.
     pub trans_dir_deg: f64,
+}
+
+/// Flow metrics on flow-only pairs.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct FlowEvalReport {
+    /// Number of pairs.
+    pub pairs: usize,
+    /// Mean end-point error (pixels) over pixels with known flow.
+    pub epe: f64,
+    /// Mean end-point error of predicting zero flow (pixels).
+    pub zero_epe: f64,
 }
 
 /// The motion `[t; r]` (metres, radians) of `cam0_from_cam1`, as TartanVO's `SE2se`.
@@ -515,9 +548,6 @@ impl Trainer {
 
     /// Losses of `batch` with the current parameters and the autograd graph (no update).
     fn losses(&self, batch: &Batch) -> Result<(Tensor, StepLosses), FlowError> {
-        if batch.pairs.is_empty() {
-            return Err(FlowError::Input("empty VO batch".into()));
-        }
         let parts = parts_of(batch);
         let (w, h) = check_batch(&parts)?;
         let dev = &self.device;
@@ -529,11 +559,15 @@ impl Trainer {
         let (gt, valid) = flow_tensors(&flows, dev)?;
         // The flow-only pairs have no camera; their pose outputs are not used, so any camera
         // of the right size does for the intrinsics layer.
+        let any_cam = batch.pairs.first().map_or_else(
+            || crate::synth::intrinsics_for(w, h, 90.0),
+            |p| p.intrinsics,
+        );
         let cams: Vec<PinholeIntrinsics> = batch
             .pairs
             .iter()
             .map(|p| p.intrinsics)
-            .chain(batch.flow_pairs.iter().map(|_| batch.pairs[0].intrinsics))
+            .chain(batch.flow_pairs.iter().map(|_| any_cam))
             .collect();
         let stride = self.model_cfg.heads.pose.input_stride;
         let intr = intrinsics_tensor(&cams, h as usize, w as usize, stride, dev)?;
@@ -546,11 +580,30 @@ impl Trainer {
             }
         }
         let gt_motion = Tensor::from_vec(motion, (batch.pairs.len(), 6), dev)?;
-        let out = self.net.forward(&t0, &t1, &intr, self.cfg.iters, true)?;
-        let l_flow = sequence_loss(&out.flow.predictions, &gt, Some(&valid), SEQUENCE_GAMMA)?;
-        let l_pose = pose_loss(&out.pose.narrow(0, 0, batch.pairs.len())?, &gt_motion)?;
+        let isolate = self.cfg.isolate_heads;
+        let out = self
+            .net
+            .forward_train(&t0, &t1, &intr, self.cfg.iters, isolate)?;
+        let l_flow = if self.cfg.normalised_flow_loss {
+            normalised_sequence_loss(&out.flow.predictions, &gt, &valid, SEQUENCE_GAMMA)?
+        } else {
+            sequence_loss(&out.flow.predictions, &gt, Some(&valid), SEQUENCE_GAMMA)?
+        };
         let [wf, wp, wv] = self.cfg.weights;
-        let mut total = ((&l_flow * wf)? + (&l_pose * wp)?)?;
+        // Only terms with a positive weight enter the graph, so a zero weight leaves the
+        // parameters that only that term reaches without a gradient (and without an update).
+        let mut terms: Vec<Tensor> = Vec::with_capacity(3);
+        if wf > 0.0 {
+            terms.push((&l_flow * wf)?);
+        }
+        let mut pose = 0.0;
+        if !batch.pairs.is_empty() {
+            let l_pose = pose_loss(&out.pose.narrow(0, 0, batch.pairs.len())?, &gt_motion)?;
+            pose = f64::from(l_pose.to_scalar::<f32>()?);
+            if wp > 0.0 {
+                terms.push((&l_pose * wp)?);
+            }
+        }
         let mut vpr = 0.0;
         let mut mined = 0.0;
         if !batch.places.images.is_empty() {
@@ -562,13 +615,24 @@ impl Trainer {
                 ));
             }
             let imgs = images_tensor(&refs, dev)?;
-            let desc = self.net.descriptors(&imgs)?;
+            let features = self.net.flow_net().features(&imgs)?;
+            let features = if isolate { features.detach() } else { features };
+            let desc = self.net.descriptor_from_features(&features)?;
             let ms =
                 multi_similarity_loss(&desc, &batch.places.labels, MultiSimilarity::default())?;
             vpr = f64::from(ms.loss.to_scalar::<f32>()?);
             mined = ms.mined_fraction;
-            total = (total + (ms.loss * wv)?)?;
+            if wv > 0.0 {
+                terms.push((ms.loss * wv)?);
+            }
         }
+        let mut terms = terms.into_iter();
+        let Some(first) = terms.next() else {
+            return Err(FlowError::Input(
+                "no loss term with a positive weight for this batch".into(),
+            ));
+        };
+        let total = terms.try_fold(first, |a, t| a + t)?;
         let epe = match out.flow.predictions.last() {
             Some(p) => end_point_error(p, &gt, Some(&valid))?,
             None => 0.0,
@@ -576,7 +640,7 @@ impl Trainer {
         let losses = StepLosses {
             step: self.step,
             flow: f64::from(l_flow.to_scalar::<f32>()?),
-            pose: f64::from(l_pose.to_scalar::<f32>()?),
+            pose,
             vpr,
             total: f64::from(total.to_scalar::<f32>()?),
             epe,
@@ -654,6 +718,36 @@ impl Trainer {
         self.step += 1;
         self.elapsed_s += t_start.elapsed().as_secs_f64();
         Ok(losses)
+    }
+
+    /// Mean flow EPE and zero-flow EPE on flow-only `pairs` (`iters` decoder iterations).
+    ///
+    /// # Errors
+    /// Data or tensor errors.
+    pub fn evaluate_flow(
+        &self,
+        pairs: &[FlowSample],
+        iters: usize,
+    ) -> Result<FlowEvalReport, FlowError> {
+        let mut r = FlowEvalReport::default();
+        let dev = &self.device;
+        for p in pairs {
+            let (w, h) = check_batch(&[(&p.img0, &p.img1, &p.flow)])?;
+            let t0 = images_tensor(&[&p.img0], dev)?;
+            let t1 = images_tensor(&[&p.img1], dev)?;
+            let (out, _, _) = self.net.flow_net().forward(&t0, &t1, iters, false)?;
+            let (gt, valid) = flow_tensors(&[&p.flow], dev)?;
+            let pred = out.final_flow()?.detach();
+            debug_assert_eq!(pred.dims4()?, (1, 2, h as usize, w as usize));
+            r.epe += end_point_error(&pred, &gt, Some(&valid))?;
+            r.zero_epe += end_point_error(&pred.zeros_like()?, &gt, Some(&valid))?;
+            r.pairs += 1;
+        }
+        if r.pairs > 0 {
+            r.epe /= r.pairs as f64;
+            r.zero_epe /= r.pairs as f64;
+        }
+        Ok(r)
     }
 
     /// Evaluates flow EPE and relative-pose errors on `pairs` (`iters` decoder iterations).

@@ -20,15 +20,15 @@
 //!    cells of a grid that hold no track (kornia's cell FAST), up to
 //!    [`GeometricConfig::max_features`].
 
+use super::lk::{LkPyramid, track as lk_track};
 use super::two_view::{TwoViewParams, relative_pose_5pt};
+use super::window::{Window, normalized};
 use super::{Correspondence, Odometry, OdometryError, OdometryEstimate, ScaleSource};
 use crate::geometry::{Mat6, PinholeIntrinsics, Se3, Vec3};
 use crate::input::Frame;
 use kornia_image::{Image, ImageSize};
 use kornia_imgproc::features::{CellDetectConfig, fast_detect_cells_u8};
-use kornia_imgproc::optical_flow_pyr_lk::{
-    PyrLKParams, build_lk_precomputed, calc_optical_flow_pyr_lk_with_precomputed,
-};
+use kornia_imgproc::optical_flow_pyr_lk::PyrLKParams;
 use serde::{Deserialize, Serialize};
 use std::collections::HashMap;
 
@@ -60,6 +60,13 @@ pub struct GeometricConfig {
     pub ground_truth_scale: bool,
     /// RANSAC seed.
     pub seed: u64,
+    /// Keyframes of the sliding-window bundle adjustment (0, the default: none, the step's
+    /// scale is the median depth ratio alone); see the `odometry::window` docs. Experimental:
+    /// with 8 keyframes it holds the scale of KITTI 07 within 5 % for 150 frames, then drifts
+    /// (t_rel 27.6 % over 500 frames against 7.1 % without it), so it is off by default.
+    pub window_keyframes: usize,
+    /// Huber width of the window's reprojection error, pixels.
+    pub window_huber_px: f64,
 }
 
 impl Default for GeometricConfig {
@@ -77,6 +84,8 @@ impl Default for GeometricConfig {
             min_scale_tracks: 12,
             ground_truth_scale: false,
             seed: 0,
+            window_keyframes: 0,
+            window_huber_px: 1.5,
         }
     }
 }
@@ -92,7 +101,8 @@ struct Track {
 
 struct Reference {
     index: usize,
-    gray: Image<f32, 1>,
+    /// The reference frame's padded LK pyramid (built once, see [`super::lk`]).
+    pyramid: LkPyramid,
     world_from_cam_gt: Option<Se3>,
 }
 
@@ -106,19 +116,22 @@ pub struct GeometricOdometry {
     points: HashMap<u64, Vec3>,
     last_step: f64,
     next_id: u64,
+    window: Option<Window>,
 }
 
 impl GeometricOdometry {
     /// A backend with the given parameters.
     pub fn new(cfg: GeometricConfig) -> Self {
         Self {
-            cfg,
             reference: None,
             intrinsics: None,
             tracks: Vec::new(),
             points: HashMap::new(),
             last_step: 1.0,
             next_id: 0,
+            window: (cfg.window_keyframes > 0)
+                .then(|| Window::new(cfg.window_keyframes, cfg.window_huber_px)),
+            cfg,
         }
     }
 
@@ -180,64 +193,51 @@ impl GeometricOdometry {
             self.next_id += 1;
         }
     }
+}
 
-    fn lk_params(&self) -> PyrLKParams {
-        PyrLKParams {
-            max_level: self.cfg.lk_levels,
-            ..PyrLKParams::default()
-        }
+fn lk_params(cfg: &GeometricConfig) -> PyrLKParams {
+    PyrLKParams {
+        max_level: cfg.lk_levels,
+        ..PyrLKParams::default()
     }
+}
 
-    /// Tracks every track from the reference into `cur`; returns the surviving tracks with their
-    /// new positions.
-    fn follow(
-        &self,
-        reference: &Image<f32, 1>,
-        cur: &Image<f32, 1>,
-        index: usize,
-    ) -> Result<Vec<(Track, [f32; 2])>, OdometryError> {
-        let err = |e: kornia_imgproc::optical_flow_pyr_lk::PyrLKError| OdometryError::Image {
-            index,
-            message: e.to_string(),
-        };
-        if self.tracks.is_empty() {
-            return Ok(Vec::new());
-        }
-        let params = self.lk_params();
-        let fwd_pre = build_lk_precomputed(reference, cur, params.max_level).map_err(err)?;
-        let prev_pts: Vec<[f32; 2]> = self.tracks.iter().map(|t| t.at_ref).collect();
-        let seeds: Vec<[f32; 2]> = self.tracks.iter().map(|t| t.last).collect();
-        let seeded = PyrLKParams {
-            use_initial_flow: true,
-            ..params.clone()
-        };
-        let fwd =
-            calc_optical_flow_pyr_lk_with_precomputed(&fwd_pre, &prev_pts, Some(&seeds), &seeded)
-                .map_err(err)?;
-        let bwd_pre = build_lk_precomputed(cur, reference, params.max_level).map_err(err)?;
-        let bwd = calc_optical_flow_pyr_lk_with_precomputed(
-            &bwd_pre,
-            &fwd.next_pts,
-            Some(&prev_pts),
-            &seeded,
-        )
-        .map_err(err)?;
-        let (w, h) = (cur.width() as f32, cur.height() as f32);
-        let max_fb2 = self.cfg.max_forward_backward_px * self.cfg.max_forward_backward_px;
-        Ok(self
-            .tracks
-            .iter()
-            .enumerate()
-            .filter_map(|(i, t)| {
-                let p = fwd.next_pts[i];
-                let back = bwd.next_pts[i];
-                let fb2 = (back[0] - t.at_ref[0]).powi(2) + (back[1] - t.at_ref[1]).powi(2);
-                let inside = p[0] >= 0.0 && p[1] >= 0.0 && p[0] < w && p[1] < h;
-                (fwd.status[i] == 1 && bwd.status[i] == 1 && fb2 <= max_fb2 && inside)
-                    .then_some((*t, p))
-            })
-            .collect())
+/// Tracks every track from the reference into the current frame (forward, then back for the
+/// forward-backward check); returns the surviving tracks with their new positions.
+fn follow(
+    tracks: &[Track],
+    cfg: &GeometricConfig,
+    reference: &mut LkPyramid,
+    cur: &mut LkPyramid,
+    index: usize,
+) -> Result<Vec<(Track, [f32; 2])>, OdometryError> {
+    let err = |e: kornia_imgproc::optical_flow_pyr_lk::PyrLKError| OdometryError::Image {
+        index,
+        message: e.to_string(),
+    };
+    if tracks.is_empty() {
+        return Ok(Vec::new());
     }
+    let params = lk_params(cfg);
+    let prev_pts: Vec<[f32; 2]> = tracks.iter().map(|t| t.at_ref).collect();
+    let seeds: Vec<[f32; 2]> = tracks.iter().map(|t| t.last).collect();
+    let fwd = lk_track(reference, cur, &prev_pts, &seeds, &params).map_err(err)?;
+    let bwd = lk_track(cur, reference, &fwd.next_pts, &prev_pts, &params).map_err(err)?;
+    let (w, h) = cur.image_size();
+    let (w, h) = (w as f32, h as f32);
+    let max_fb2 = cfg.max_forward_backward_px * cfg.max_forward_backward_px;
+    Ok(tracks
+        .iter()
+        .enumerate()
+        .filter_map(|(i, t)| {
+            let p = fwd.next_pts[i];
+            let back = bwd.next_pts[i];
+            let fb2 = (back[0] - t.at_ref[0]).powi(2) + (back[1] - t.at_ref[1]).powi(2);
+            let inside = p[0] >= 0.0 && p[1] >= 0.0 && p[0] < w && p[1] < h;
+            (fwd.status[i] == 1 && bwd.status[i] == 1 && fb2 <= max_fb2 && inside)
+                .then_some((*t, p))
+        })
+        .collect())
 }
 
 fn median(mut v: Vec<f64>) -> Option<f64> {
@@ -302,17 +302,32 @@ impl Odometry for GeometricOdometry {
         }
         self.intrinsics = Some(k);
         let (u8img, f32img) = Self::images(frame)?;
-        let Some(reference) = self.reference.as_ref() else {
+        let mut pyramid =
+            LkPyramid::new(&f32img, self.cfg.lk_levels).map_err(|e| OdometryError::Image {
+                index: frame.index,
+                message: e.to_string(),
+            })?;
+        let Some(reference) = self.reference.as_mut() else {
             self.reference = Some(Reference {
                 index: frame.index,
-                gray: f32img,
+                pyramid,
                 world_from_cam_gt: frame.world_from_cam,
             });
             self.replenish(&u8img);
+            if let Some(w) = self.window.as_mut() {
+                w.start(self.tracks.iter().map(|t| (t.id, normalized(&k, t.at_ref))));
+            }
             return Ok(None);
         };
         let ref_index = reference.index;
-        let followed = self.follow(&reference.gray, &f32img, frame.index)?;
+        let ref_gt = reference.world_from_cam_gt;
+        let followed = follow(
+            &self.tracks,
+            &self.cfg,
+            &mut reference.pyramid,
+            &mut pyramid,
+            frame.index,
+        )?;
         let parallax = median(
             followed
                 .iter()
@@ -381,7 +396,7 @@ impl Odometry for GeometricOdometry {
         let correspondences = correspondences(&followed, Some(&two_view.inliers));
 
         // Scale of this step.
-        let gt_step = match (reference.world_from_cam_gt, frame.world_from_cam) {
+        let gt_step = match (ref_gt, frame.world_from_cam) {
             (Some(a), Some(b)) if self.cfg.ground_truth_scale => {
                 Some((a.inverse() * b).translation.norm())
             }
@@ -409,11 +424,36 @@ impl Odometry for GeometricOdometry {
         } else {
             (self.last_step, ScaleSource::ConstantSpeed)
         };
-        self.last_step = step;
-        let cur_from_ref = Se3::new(
+        let mut cur_from_ref = Se3::new(
             cur_from_ref_unit.rotation,
             cur_from_ref_unit.translation * step,
         );
+        // The window refines the step against the map (not with ground-truth steps).
+        if let Some(w) = self
+            .window
+            .as_mut()
+            .filter(|w| w.is_started() && gt_step.is_none())
+        {
+            let inliers: Vec<(u64, [f64; 2], [f64; 2])> = followed
+                .iter()
+                .zip(&two_view.inliers)
+                .filter(|(_, inl)| **inl)
+                .map(|((t, p), _)| (t.id, normalized(&k, t.at_ref), normalized(&k, *p)))
+                .collect();
+            let triangulated: HashMap<u64, Vec3> = two_view
+                .points
+                .iter()
+                .filter(|(_, x)| x.z > 0.0)
+                .map(|(i, x)| (followed[*i].0.id, x * step))
+                .collect();
+            let update = w.add(cur_from_ref, &inliers, &triangulated, [k.fx, k.fy]);
+            let refined = update.ref_from_cur.inverse();
+            if refined.is_finite() && refined.translation.norm() > 1e-9 {
+                cur_from_ref = refined;
+            }
+        }
+        self.last_step = cur_from_ref.translation.norm();
+        let step = self.last_step;
 
         // New 3-D points in the current frame, at the chain's scale.
         self.points = two_view
@@ -437,7 +477,7 @@ impl Odometry for GeometricOdometry {
         let inliers = two_view.inlier_count();
         self.reference = Some(Reference {
             index: frame.index,
-            gray: f32img,
+            pyramid,
             world_from_cam_gt: frame.world_from_cam,
         });
         self.replenish(&u8img);

@@ -11,10 +11,13 @@
 //! names (the last frame at which it measured motion), so a backend can hold its reference while
 //! the camera barely moves and the pipeline chains `world_from_cur = world_from_ref · ref_from_cur`.
 
+mod bundle;
 mod geometric;
 #[cfg(feature = "learned")]
 mod learned;
+mod lk;
 mod two_view;
+mod window;
 
 pub use geometric::{GeometricConfig, GeometricOdometry};
 #[cfg(feature = "learned")]

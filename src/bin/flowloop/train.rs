@@ -76,6 +76,42 @@ pub struct Args {
     /// Number of training worlds (seeds 0..N).
     #[arg(long, default_value_t = 6)]
     worlds: u64,
+    /// Multiplier of the layered pairs' displacement ranges (0.5: FlyingChairs-like).
+    #[arg(long, default_value_t = 1.0)]
+    layered_scale: f64,
+    /// Pre-rendered views that texture the layered pairs (0: two ray-cast views per pair).
+    #[arg(long, default_value_t = 0)]
+    layered_bank: usize,
+    /// VO ground truth longer than this (pixels) is not trained on.
+    #[arg(long)]
+    max_flow: Option<f32>,
+    /// Loss weights `flow,pose,place` (paper A: 0.05,1,1).
+    #[arg(long, default_value = "0.05,1,1")]
+    loss_weights: String,
+    /// Keep the pose and place losses out of the shared backbone (detached head inputs).
+    #[arg(long)]
+    isolate_heads: bool,
+    /// Normalise the flow loss per pair by its mean displacement.
+    #[arg(long)]
+    normalised_flow_loss: bool,
+    /// Device: `cpu`, or `cuda` (CUDA device 0; needs a build with the `cuda` feature).
+    #[arg(long, default_value = "cpu")]
+    device: String,
+}
+
+fn parse_weights(s: &str) -> Result<[f64; 3]> {
+    let v: Vec<f64> = s
+        .split(',')
+        .map(|t| {
+            t.trim()
+                .parse::<f64>()
+                .with_context(|| format!("--loss-weights: `{t}` is not a number"))
+        })
+        .collect::<Result<_>>()?;
+    match v[..] {
+        [a, b, c] if v.iter().all(|x| x.is_finite() && *x >= 0.0) => Ok([a, b, c]),
+        _ => bail!("--loss-weights needs three finite non-negative numbers, got `{s}`"),
+    }
 }
 
 fn with_suffix(p: &Path, suffix: &str) -> PathBuf {
@@ -95,13 +131,31 @@ fn parse_sizes(s: &str) -> Result<Vec<[u32; 2]>> {
 
 /// Runs `flowloop train`.
 pub fn run(args: Args) -> Result<()> {
+    for (name, v) in [
+        ("--log-every", args.log_every),
+        ("--checkpoint-every", args.checkpoint_every),
+        ("--eval-every", args.eval_every),
+    ] {
+        if v == 0 {
+            bail!("{name} must be at least 1");
+        }
+    }
+    let loss_weights = parse_weights(&args.loss_weights)?;
+    if let Some(dir) = args.out.parent().filter(|d| !d.as_os_str().is_empty()) {
+        std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+    }
     if let Some(t) = args.threads {
         rayon::ThreadPoolBuilder::new()
             .num_threads(t)
             .build_global()
             .context("configuring the thread pool")?;
     }
-    let device = Device::Cpu;
+    let device = match args.device.as_str() {
+        "cpu" => Device::Cpu,
+        "cuda" => Device::new_cuda(0)
+            .context("--device cuda: CUDA device 0 (build with `--features cuda`)")?,
+        other => bail!("--device must be `cpu` or `cuda`, got `{other}`"),
+    };
     let ckpt = with_suffix(&args.out, ".ckpt");
     let log_path = with_suffix(&args.out, ".log.jsonl");
     let model = ModelConfig::preset(&args.preset)?;
@@ -125,6 +179,9 @@ pub fn run(args: Args) -> Result<()> {
             warmup: args.warmup.min(args.steps / 10 + 1),
             iters: args.iters,
             seed: args.seed,
+            weights: loss_weights,
+            isolate_heads: args.isolate_heads,
+            normalised_flow_loss: args.normalised_flow_loss,
             ..TrainConfig::default()
         };
         match &args.init {
@@ -139,6 +196,9 @@ pub fn run(args: Args) -> Result<()> {
         sizes: parse_sizes(&args.sizes)?,
         pairs: args.batch,
         layered_pairs: args.layered,
+        layered_scale: args.layered_scale,
+        layered_bank: args.layered_bank,
+        max_flow: args.max_flow,
         grayscale: args.grayscale,
         places: args.places,
         views: args.views,
@@ -217,17 +277,19 @@ pub fn run(args: Args) -> Result<()> {
             save(&trainer)?;
         }
         if s % args.eval_every == 0 || s == args.steps {
+            let iters = trainer.net().config().flow.decoder.iters;
             let pairs = data.eval_pairs()?;
-            let r = trainer.evaluate(&pairs, trainer.net().config().flow.decoder.iters)?;
+            let r = trainer.evaluate(&pairs, iters)?;
+            let layered = trainer.evaluate_flow(&data.eval_flow_pairs()?, iters)?;
             bar.println(format!(
-                "step {s}: held-out EPE {:.3} px (zero flow {:.3}), rotation {:.3} deg, \
-                 translation direction {:.2} deg",
-                r.epe, r.zero_epe, r.rot_deg, r.trans_dir_deg
+                "step {s}: held-out VO EPE {:.3} px (zero flow {:.3}), layered EPE {:.3} px \
+                 (zero flow {:.3}), rotation {:.3} deg, translation direction {:.2} deg",
+                r.epe, r.zero_epe, layered.epe, layered.zero_epe, r.rot_deg, r.trans_dir_deg
             ));
             writeln!(
                 log,
                 "{}",
-                serde_json::json!({"event": "eval", "step": s, "report": r})
+                serde_json::json!({"event": "eval", "step": s, "report": r, "layered": layered})
             )?;
         }
     }

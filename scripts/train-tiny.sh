@@ -1,0 +1,91 @@
+#!/usr/bin/env bash
+# Trains the `tiny` flow backbone + triple head in phases, each resumable, on the CPU or on a
+# CUDA GPU (the same recipe; a GPU only runs it faster).
+#
+#   scripts/train-tiny.sh PHASE STEPS [more `flowloop train` flags]
+#
+# PHASE
+#   a  flow only: FlyingChairs-style layered pairs (displacements x0.6), flow loss alone
+#   b  flow on VO pairs too: valid pixels only (occluded / out of view dropped), ground truth
+#      beyond 64 px dropped, per-pair normalised loss; half layered pairs so A is not forgotten;
+#      starts from phase A's weights
+#   c  pose and place heads: the pose + place losses with detached head inputs (they cannot
+#      change the backbone), the flow loss keeps training the backbone; starts from phase B
+#
+# Every phase writes weights/train/phase-P.safetensors (inference weights), .ckpt (parameters,
+# AdamW moments and step: commit it, and `--resume` continues exactly on any machine) and
+# .log.jsonl (losses, held-out evaluations). An existing checkpoint of the phase is resumed;
+# otherwise the phase starts from the previous phase's weights (`--init`).
+#
+# Environment: DEVICE=cpu|cuda (default: cuda when nvidia-smi sees a GPU), THREADS (CPU
+# threads, default 1), FLOWLOOP (a prebuilt binary; default: build it with cargo).
+set -euo pipefail
+cd "$(dirname "$0")/.."
+
+phase="${1:?usage: scripts/train-tiny.sh a|b|c STEPS [flags]}"
+steps="${2:?usage: scripts/train-tiny.sh a|b|c STEPS [flags]}"
+shift 2
+
+if [ -z "${DEVICE:-}" ]; then
+  if command -v nvidia-smi > /dev/null && nvidia-smi -L > /dev/null 2>&1; then
+    DEVICE=cuda
+  else
+    DEVICE=cpu
+  fi
+fi
+threads="${THREADS:-1}"
+
+if [ -z "${FLOWLOOP:-}" ]; then
+  features="cli,learned"
+  [ "$DEVICE" = cuda ] && features="$features,cuda"
+  cargo build --release --no-default-features --features "$features" --bin flowloop
+  FLOWLOOP="${CARGO_TARGET_DIR:-target}/release/flowloop"
+fi
+
+dir=weights/train
+mkdir -p "$dir"
+out="$dir/phase-$phase.safetensors"
+
+common=(--preset tiny --steps "$steps" --out "$out" --device "$DEVICE" --threads "$threads"
+  --seed 0 --log-every 20 --eval-every 500 --checkpoint-every 100)
+case "$phase" in
+  a)
+    prev=""
+    recipe=(--lr 6e-4 --warmup 300 --batch 0 --layered 4 --layered-scale 0.6 --layered-bank 512 --places 0
+      --loss-weights 1,0,0 --isolate-heads)
+    ;;
+  b)
+    prev="$dir/phase-a.safetensors"
+    recipe=(--lr 3e-4 --warmup 100 --batch 2 --layered 2 --layered-scale 0.6 --layered-bank 512 --max-flow 64
+      --normalised-flow-loss --places 0 --loss-weights 1,0,0 --isolate-heads --grayscale 0.3)
+    ;;
+  c)
+    prev="$dir/phase-b.safetensors"
+    recipe=(--lr 3e-4 --warmup 100 --batch 4 --layered 1 --layered-scale 0.6 --layered-bank 512 --max-flow 64
+      --normalised-flow-loss --places 4 --views 3 --loss-weights 1,1,1 --isolate-heads
+      --grayscale 0.3)
+    ;;
+  *)
+    echo "unknown phase '$phase' (a, b or c)" >&2
+    exit 2
+    ;;
+esac
+
+if [ -f "$out.ckpt" ]; then
+  start=(--resume)
+elif [ -n "$prev" ]; then
+  [ -f "$prev" ] || { echo "phase $phase starts from $prev, which does not exist" >&2; exit 1; }
+  start=(--init "$prev")
+else
+  start=()
+fi
+
+echo "phase $phase on $DEVICE: $FLOWLOOP train ${common[*]} ${recipe[*]} ${start[*]} $*"
+RAYON_NUM_THREADS="$threads" CANDLE_NUM_THREADS="$threads" \
+  "$FLOWLOOP" train "${common[@]}" "${recipe[@]}" "${start[@]}" "$@"
+
+# Provenance: the commit, the command (in the log's start events) and the last evaluation.
+{
+  echo "phase $phase, $(date -u +%FT%TZ), commit $(git rev-parse --short HEAD 2>/dev/null || echo unknown), device $DEVICE"
+  grep '"event":"eval"' "$out.log.jsonl" | tail -n 1
+} >> "$dir/phase-$phase.provenance.txt"
