@@ -7,7 +7,9 @@
 //! For every new frame:
 //! 1. the tracks are followed from the reference into the frame with kornia's pyramidal LK,
 //!    seeded with their last position, and kept only if tracking back lands within
-//!    [`GeometricConfig::max_forward_backward_px`] of the start;
+//!    [`GeometricConfig::max_forward_backward_px`] of the start. Each frame's pyramid is built
+//!    once, on the image padded by its replicated border, so every 21x21 window takes kornia's
+//!    interior fast path (module `odometry::lk`);
 //! 2. if the median displacement is below [`GeometricConfig::min_parallax_px`] the camera has
 //!    not moved enough: the reference is kept and the frame gets the reference's pose;
 //! 3. otherwise `cur_from_ref` is estimated with the 5-point solver in RANSAC
@@ -16,6 +18,9 @@
 //!    both in the previous step (`X_prev`, expressed in the reference frame at the chain's scale)
 //!    and in this one (`X_unit`). With too few such tracks the previous length is carried over;
 //!    with ground truth and [`GeometricConfig::ground_truth_scale`] the true length is used;
+//!    optionally ([`GeometricConfig::window_keyframes`], experimental, off by default) a
+//!    sliding-window bundle adjustment then refines the step against the landmarks of the last
+//!    keyframes (module `odometry::window`);
 //! 5. the frame becomes the new reference; outliers are dropped and new corners are detected in
 //!    cells of a grid that hold no track (kornia's cell FAST), up to
 //!    [`GeometricConfig::max_features`].
