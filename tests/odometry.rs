@@ -142,3 +142,51 @@ fn kitti_correspondences_match_inliers_and_parallax() {
     }
     assert_eq!(checked, 7);
 }
+
+/// Sim(3)-aligned KITTI drift and ATE of the geometric backend on a whole fixture.
+fn drift_and_ate(fixture: &str, frames: usize) -> (f64, f64, f64) {
+    use flowloop::eval::{Alignment, EvalConfig, Metric, MetricResult, evaluate_trajectories};
+    use flowloop::geometry::Trajectory;
+    let seq = KittiSequence::open(&shared_data(fixture), 0).unwrap();
+    let mut odo = GeometricOdometry::new(GeometricConfig::default());
+    let (mut est, mut gt): (Vec<Se3>, Vec<Se3>) = (Vec::new(), Vec::new());
+    for frame in seq.take(frames) {
+        let frame = frame.unwrap();
+        gt.push(frame.world_from_cam.unwrap());
+        let w = match odo.track(&frame).unwrap() {
+            None => gt[0],
+            Some(e) => est[e.reference] * e.ref_from_cur,
+        };
+        est.push(w);
+    }
+    let (r, e) = (Trajectory::from_poses(gt), Trajectory::from_poses(est));
+    let run = |metric| {
+        let cfg = EvalConfig {
+            metric,
+            alignment: Alignment::Sim3,
+            ..EvalConfig::default()
+        };
+        evaluate_trajectories(&r, &e, &cfg).unwrap().result
+    };
+    let MetricResult::Drift(d) = run(Metric::Kitti) else {
+        panic!("not a drift result")
+    };
+    let MetricResult::Errors(a) = run(Metric::Ape) else {
+        panic!("not an error series")
+    };
+    (d.t_rel_percent, d.r_rel_deg_per_100m, a.stats.rmse)
+}
+
+/// KITTI 07 frames 0-499 (329 m of real driving, lossy video), no ground-truth scale. Measured
+/// with the padded-pyramid LK (release build): t_rel 7.06 %, r_rel 1.30 deg/100 m, Sim(3) ATE
+/// 5.30 m (before: 30.6 %, 2.78 deg/100 m, 23.67 m; OpenCV LK + 5-point with unit steps 9.0 %,
+/// 4.60 deg/100 m, 7.24 m). Bounds: the measured values plus about 20 %.
+#[test]
+#[ignore = "500 frames: run in release (cargo test --release --test odometry -- --ignored)"]
+fn kitti_07_drift_stays_below_the_measured_bounds() {
+    let (t_rel, r_rel, ate) = drift_and_ate("kitti/07-video-0-499", 500);
+    eprintln!("KITTI 07: t_rel {t_rel:.2} %, r_rel {r_rel:.2} deg/100 m, Sim(3) ATE {ate:.2} m");
+    assert!(t_rel < 8.5, "t_rel {t_rel} %");
+    assert!(r_rel < 1.6, "r_rel {r_rel} deg/100 m");
+    assert!(ate < 6.4, "ATE {ate} m");
+}

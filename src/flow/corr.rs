@@ -8,7 +8,7 @@
 //! spacing, bilinearly, with zeros outside the map (`grid_sample(align_corners=True)`).
 //! Window entry `k = iy (2r+1) + ix` is the offset `(dx, dy) = (ix - r, iy - r)`.
 
-use candle_core::{DType, Result, Tensor};
+use candle_core::{Result, Tensor};
 
 /// 2x2 average pooling of `[B, C, h, w]` that drops a trailing odd row or column, as
 /// `avg_pool2d(2)` does, but crops first. candle 0.11's `avg_pool2d` backward pass is
@@ -156,7 +156,11 @@ impl CorrPyramid {
         for l in 0..levels {
             let Some((map, h, w)) = self.levels.get(l) else {
                 let dev = self.levels[0].0.device();
-                parts.push(Tensor::zeros((n, side * side), DType::F32, dev)?);
+                parts.push(Tensor::zeros(
+                    (n, side * side),
+                    self.levels[0].0.dtype(),
+                    dev,
+                )?);
                 continue;
             };
             let (h, w) = (*h as i64, *w as i64);
@@ -397,7 +401,7 @@ mod tests {
                 let mut max_err = 0.0f64;
                 let mut max_g = 0.0f64;
                 for k in 0..base.len() {
-                    let mut eval = |d: f64| {
+                    let eval = |d: f64| {
                         let mut v = base.clone();
                         v[k] += d;
                         let t = Tensor::from_vec(v, (1, c, h, w), &dev).unwrap();

@@ -506,7 +506,7 @@ mod tests {
             // Every flow entry; every 7th mask logit (576 x 6 of them).
             let step = if is_flow { 1 } else { 7 };
             for k in (0..base.len()).step_by(step) {
-                let mut at = |d: f64| {
+                let at = |d: f64| {
                     let mut v = base.clone();
                     v[k] += d;
                     let t = Tensor::from_vec(v, &shape, &dev).unwrap();

@@ -232,10 +232,4 @@ impl Window {
         self.landmarks
             .retain(|id, _| kfs.iter().any(|k| k.obs.contains_key(id)));
     }
-
-    /// Number of landmarks.
-    #[cfg(test)]
-    pub(crate) fn landmark_count(&self) -> usize {
-        self.landmarks.len()
-    }
 }

@@ -259,6 +259,13 @@ fn rmse(e: &eval::Evaluation) -> f64 {
 
 /// Runs `flowloop run`.
 pub fn run(a: Args) -> Result<()> {
+    // Every output file's folder is created, so `--out out/run.txt` works in a fresh clone.
+    for path in [&a.out, &a.rrd, &a.g2o, &a.mcap_out].into_iter().flatten() {
+        if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
+            std::fs::create_dir_all(dir)
+                .with_context(|| format!("creating the folder of {}", path.display()))?;
+        }
+    }
     let mut config: SlamConfig = match &a.config {
         Some(p) => {
             let text = std::fs::read_to_string(p).with_context(|| p.display().to_string())?;
