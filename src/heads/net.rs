@@ -286,22 +286,7 @@ impl DualTaskNet {
         isolate_heads: bool,
     ) -> Result<PairOutput> {
         let (flow, e0, e1) = self.flow.forward(img0, img1, iters, true)?;
-        if !isolate_heads {
-            return self.finish(flow, e0, e1, intrinsics);
-        }
-        let detached = FlowOutput {
-            predictions: flow.predictions.iter().map(Tensor::detach).collect(),
-            flow_low: flow.flow_low.detach(),
-        };
-        let descriptor0 = self.mixer.forward(&e0.features.detach())?;
-        let pose = self.pose_from_flow(&detached, intrinsics, &descriptor0)?;
-        Ok(PairOutput {
-            flow,
-            pose,
-            descriptor0,
-            encoded0: e0,
-            encoded1: e1,
-        })
+        self.finish_with(flow, e0, e1, intrinsics, isolate_heads)
     }
 
     /// As [`DualTaskNet::forward`] from cached encodings.
@@ -329,8 +314,31 @@ impl DualTaskNet {
         e1: EncodedImage,
         intrinsics: &Tensor,
     ) -> Result<PairOutput> {
-        let descriptor0 = self.mixer.forward(&e0.features)?;
-        let pose = self.pose_from_flow(&flow, intrinsics, &descriptor0)?;
+        self.finish_with(flow, e0, e1, intrinsics, false)
+    }
+
+    /// The heads on a flow output; with `detach` they read detached flow and features.
+    fn finish_with(
+        &self,
+        flow: FlowOutput,
+        e0: EncodedImage,
+        e1: EncodedImage,
+        intrinsics: &Tensor,
+        detach: bool,
+    ) -> Result<PairOutput> {
+        let (descriptor0, pose) = if detach {
+            let detached = FlowOutput {
+                predictions: flow.predictions.iter().map(Tensor::detach).collect(),
+                flow_low: flow.flow_low.detach(),
+            };
+            let d = self.mixer.forward(&e0.features.detach())?;
+            let p = self.pose_from_flow(&detached, intrinsics, &d)?;
+            (d, p)
+        } else {
+            let d = self.mixer.forward(&e0.features)?;
+            let p = self.pose_from_flow(&flow, intrinsics, &d)?;
+            (d, p)
+        };
         Ok(PairOutput {
             flow,
             pose,
