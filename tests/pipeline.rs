@@ -222,3 +222,231 @@ fn loop_closure_corrects_drift_through_the_pose_graph() {
         "loop closure did not reduce the error: {before} -> {after}"
     );
 }
+
+/// The oracle closer, failing on its `fail_at`-th keyframe (1-based) after recording it, as a
+/// closer whose database insert succeeded but whose verification then failed would.
+struct FailingCloser {
+    inner: OracleLoopCloser,
+    calls: usize,
+    fail_at: usize,
+}
+
+impl flowloop::place_recognition::LoopCloser for FailingCloser {
+    fn name(&self) -> &'static str {
+        "failing"
+    }
+    fn process_keyframe(
+        &mut self,
+        kf: &flowloop::place_recognition::KeyframeInfo,
+        frame: &Frame,
+    ) -> Result<
+        Vec<flowloop::place_recognition::LoopClosure>,
+        flowloop::place_recognition::PlaceError,
+    > {
+        self.calls += 1;
+        let out = self.inner.process_keyframe(kf, frame)?;
+        if self.calls == self.fail_at {
+            return Err(flowloop::place_recognition::PlaceError::Network(
+                "injected failure".into(),
+            ));
+        }
+        Ok(out)
+    }
+}
+
+/// The Sim(3) backend, failing (with a typed source) on its `fail_at`-th optimisation.
+struct FailingBackend {
+    inner: flowloop::pipeline::Sim3GraphBackend,
+    calls: usize,
+    fail_at: usize,
+}
+
+impl flowloop::pipeline::GraphBackend for FailingBackend {
+    fn optimize(
+        &mut self,
+        poses: &mut [flowloop::geometry::Sim3],
+        edges: &[flowloop::pipeline::GraphEdge],
+    ) -> Result<flowloop::pipeline::GraphReport, String> {
+        self.try_optimize(poses, edges).map_err(|e| e.to_string())
+    }
+    fn try_optimize(
+        &mut self,
+        poses: &mut [flowloop::geometry::Sim3],
+        edges: &[flowloop::pipeline::GraphEdge],
+    ) -> Result<flowloop::pipeline::GraphReport, flowloop::pipeline::GraphError> {
+        self.calls += 1;
+        if self.calls == self.fail_at {
+            return Err(flowloop::pipeline::GraphError::Backend(Box::new(
+                std::io::Error::other("injected solver failure"),
+            )));
+        }
+        self.inner.try_optimize(poses, edges)
+    }
+}
+
+fn loop_config() -> SlamConfig {
+    SlamConfig {
+        keyframes: KeyframePolicy {
+            min_parallax_px: 8.0,
+            max_rotation_deg: 90.0,
+            max_interval_s: 100.0,
+        },
+        ..SlamConfig::default()
+    }
+}
+
+fn drifting() -> Box<DriftingOdometry> {
+    Box::new(DriftingOdometry {
+        inner: ScriptedOdometry { last: None },
+    })
+}
+
+fn oracle() -> OracleLoopCloser {
+    OracleLoopCloser {
+        keyframes: Vec::new(),
+    }
+}
+
+/// What a caller can see of the state: trajectory, keyframe count, edge count, loop count and
+/// keyframe poses; must not change when `process` fails.
+type VisibleState = (
+    Vec<Se3>,
+    usize,
+    usize,
+    usize,
+    Vec<(usize, flowloop::geometry::Sim3)>,
+);
+
+fn visible_state(slam: &Slam) -> VisibleState {
+    (
+        slam.trajectory().poses().to_vec(),
+        slam.keyframe_count(),
+        slam.edges().len(),
+        slam.loop_closures().len(),
+        slam.keyframe_poses(),
+    )
+}
+
+/// The structure every run must have: keyframes of recorded frames, a chain of odometry edges
+/// between consecutive keyframes, loops between keyframes.
+fn assert_consistent(r: &flowloop::pipeline::SlamResult, frames: &[usize]) {
+    assert_eq!(r.trajectory.len(), frames.len());
+    assert_eq!(r.keyframes.len(), r.keyframe_poses.len());
+    assert!(r.keyframes.windows(2).all(|w| w[0] < w[1]));
+    assert!(
+        r.keyframes.iter().all(|k| frames.contains(k)),
+        "{:?}",
+        r.keyframes
+    );
+    let odometry: Vec<_> = r.edges.iter().filter(|e| !e.is_loop).collect();
+    assert_eq!(odometry.len(), r.keyframes.len() - 1);
+    assert!(
+        odometry
+            .iter()
+            .enumerate()
+            .all(|(i, e)| e.from == i && e.to == i + 1)
+    );
+    for l in &r.loop_closures {
+        assert!(r.keyframes.contains(&l.query) && r.keyframes.contains(&l.matched));
+    }
+    assert_eq!(
+        r.edges.iter().filter(|e| e.is_loop).count(),
+        r.loop_closures.len()
+    );
+}
+
+#[test]
+fn a_failing_loop_closer_leaves_the_state_unchanged_and_the_run_goes_on() {
+    // The clean run, for the odometry poses.
+    let mut clean = SlamBuilder::new(loop_config())
+        .odometry(drifting())
+        .build()
+        .unwrap();
+    for i in 0..140 {
+        clean.process(&frame(i, circle_pose(i))).unwrap();
+    }
+    let clean = clean.finish();
+
+    let mut slam = SlamBuilder::new(loop_config())
+        .odometry(drifting())
+        .loop_closer(Box::new(FailingCloser {
+            inner: oracle(),
+            calls: 0,
+            fail_at: 5,
+        }))
+        .build()
+        .unwrap();
+    let mut failed = Vec::new();
+    let mut processed = Vec::new();
+    for i in 0..140 {
+        let before = visible_state(&slam);
+        match slam.process(&frame(i, circle_pose(i))) {
+            Ok(_) => processed.push(i),
+            Err(e) => {
+                assert!(matches!(e, PipelineError::Place(_)), "{e}");
+                assert_eq!(visible_state(&slam), before, "frame {i} changed the state");
+                failed.push(i);
+            }
+        }
+    }
+    // Keyframes every 2 frames (4 px each, 8 px threshold): the fifth is frame 8.
+    assert_eq!(failed, vec![8]);
+    let r = slam.finish();
+    assert_consistent(&r, &processed);
+    // The odometry chain goes on through the failed frame: every other frame has the pose of
+    // the clean run.
+    for (k, &i) in processed.iter().enumerate() {
+        let d = (r.odometry_trajectory.poses()[k].inverse() * clean.odometry_trajectory.poses()[i])
+            .log()
+            .norm();
+        assert!(d < 1e-12, "frame {i}: odometry differs by {d}");
+    }
+    assert!(
+        !r.loop_closures.is_empty(),
+        "no loop closed after the failure"
+    );
+    let gt = r.ground_truth.clone().unwrap();
+    let (before, after) = (ate(&r.odometry_trajectory, &gt), ate(&r.trajectory, &gt));
+    assert!(after < 0.3 * before, "{before} -> {after}");
+}
+
+#[test]
+fn a_failing_graph_backend_leaves_the_state_unchanged_and_the_run_goes_on() {
+    let mut slam = SlamBuilder::new(loop_config())
+        .odometry(drifting())
+        .loop_closer(Box::new(oracle()))
+        .graph_backend(Box::new(FailingBackend {
+            inner: flowloop::pipeline::Sim3GraphBackend::default(),
+            calls: 0,
+            fail_at: 1,
+        }))
+        .build()
+        .unwrap();
+    let mut failed = Vec::new();
+    let mut processed = Vec::new();
+    for i in 0..140 {
+        let before = visible_state(&slam);
+        match slam.process(&frame(i, circle_pose(i))) {
+            Ok(_) => processed.push(i),
+            Err(e) => {
+                // The typed error keeps its cause.
+                assert!(matches!(e, PipelineError::Graph(_)), "{e}");
+                let source = std::error::Error::source(&e).map(ToString::to_string);
+                assert_eq!(source.as_deref(), Some("injected solver failure"));
+                assert_eq!(visible_state(&slam), before, "frame {i} changed the state");
+                failed.push(i);
+            }
+        }
+    }
+    assert_eq!(failed.len(), 1, "{failed:?}");
+    let r = slam.finish();
+    assert_consistent(&r, &processed);
+    assert!(
+        !r.loop_closures.is_empty(),
+        "no loop closed after the failure"
+    );
+    assert!(r.loop_closures.iter().all(|l| l.query != failed[0]));
+    let gt = r.ground_truth.clone().unwrap();
+    let (before, after) = (ate(&r.odometry_trajectory, &gt), ate(&r.trajectory, &gt));
+    assert!(after < 0.3 * before, "{before} -> {after}");
+}

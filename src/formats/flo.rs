@@ -126,6 +126,6 @@ pub fn write_flo(path: &Path, flow: &FlowField) -> Result<(), FormatError> {
     for v in &flow.data {
         buf.extend_from_slice(&v.to_le_bytes());
     }
-    let mut f = std::fs::File::create(path).map_err(|e| FormatError::io(path, e))?;
+    let mut f = super::text::create_file(path)?;
     f.write_all(&buf).map_err(|e| FormatError::io(path, e))
 }

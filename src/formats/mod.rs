@@ -16,8 +16,9 @@ mod text;
 pub use flo::{FlowField, UNKNOWN_FLOW_THRESHOLD, read_flo, write_flo};
 pub use npy::{read_npy_f32, write_npy_f32};
 pub use poses::{
-    PoseFormat, QUATERNION_TOLERANCE, ROTATION_TOLERANCE, cam_from_ned, ned_from_cam,
-    pose_cam_from_ned, pose_ned_from_cam, read_euroc, read_kitti_matrices, read_kitti_poses,
-    read_tartanair_poses, read_tum, write_kitti_poses, write_tartanair_poses, write_tum,
+    PoseFormat, QUATERNION_TOLERANCE, ROTATION_TOLERANCE, cam_from_ned, format_pose_line,
+    ned_from_cam, pose_cam_from_ned, pose_ned_from_cam, read_euroc, read_kitti_matrices,
+    read_kitti_poses, read_tartanair_poses, read_tum, write_kitti_poses, write_poses_atomic,
+    write_tartanair_poses, write_tum,
 };
-pub use text::{FormatError, data_lines, parse_floats};
+pub use text::{FormatError, create_file, create_parent_dirs, data_lines, parse_floats};

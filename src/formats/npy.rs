@@ -9,7 +9,7 @@ use std::path::Path;
 /// # Errors
 /// [`FormatError::Io`] on write failure; [`FormatError::File`] if `data` does not match `shape`.
 pub fn write_npy_f32(path: &Path, shape: &[usize], data: &[f32]) -> Result<(), FormatError> {
-    if shape.iter().product::<usize>() != data.len() {
+    if shape.iter().try_fold(1usize, |acc, &d| acc.checked_mul(d)) != Some(data.len()) {
         return Err(FormatError::file(
             path,
             "array length does not match its shape",
@@ -34,7 +34,7 @@ pub fn write_npy_f32(path: &Path, shape: &[usize], data: &[f32]) -> Result<(), F
     for v in data {
         buf.extend_from_slice(&v.to_le_bytes());
     }
-    let mut f = std::fs::File::create(path).map_err(|e| FormatError::io(path, e))?;
+    let mut f = super::text::create_file(path)?;
     f.write_all(&buf).map_err(|e| FormatError::io(path, e))
 }
 
@@ -89,21 +89,70 @@ pub fn read_npy_f32(path: &Path) -> Result<(Vec<usize>, Vec<f32>), FormatError> 
         .map(|s| s.parse::<usize>())
         .collect::<Result<Vec<_>, _>>()
         .map_err(|_| FormatError::file(path, format!("bad shape '{shape_str}'")))?;
-    let n: usize = shape.iter().product();
+    // A crafted shape must not wrap: the byte count is computed with checked arithmetic.
+    let nbytes = shape
+        .iter()
+        .try_fold(4usize, |acc, &d| acc.checked_mul(d))
+        .ok_or_else(|| {
+            FormatError::file(
+                path,
+                format!("shape {shape:?} is too large (its byte count overflows)"),
+            )
+        })?;
     let body = &bytes[start + hlen..];
-    if body.len() < 4 * n {
+    if body.len() < nbytes {
         return Err(FormatError::file(
             path,
             format!(
-                "truncated: shape {shape:?} needs {} bytes, found {}",
-                4 * n,
+                "truncated: shape {shape:?} needs {nbytes} bytes, found {}",
                 body.len()
             ),
         ));
     }
-    let data = body[..4 * n]
+    let data = body[..nbytes]
         .chunks_exact(4)
         .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
         .collect();
     Ok((shape, data))
+}
+
+#[cfg(test)]
+mod tests {
+    #![allow(clippy::unwrap_used)]
+    use super::*;
+
+    fn npy_with_header(header: &str, body: &[u8]) -> Vec<u8> {
+        let mut buf = b"\x93NUMPY\x01\x00".to_vec();
+        buf.extend_from_slice(&(header.len() as u16).to_le_bytes());
+        buf.extend_from_slice(header.as_bytes());
+        buf.extend_from_slice(body);
+        buf
+    }
+
+    #[test]
+    fn overflowing_shape_is_an_error_naming_the_file() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("huge.npy");
+        // 2^32 * 2^32 * 4 bytes wraps a u64 product to 0: must be refused, not read as empty.
+        let header =
+            "{'descr': '<f4', 'fortran_order': False, 'shape': (4294967296, 4294967296), }\n";
+        std::fs::write(&path, npy_with_header(header, &[])).unwrap();
+        let e = read_npy_f32(&path).unwrap_err().to_string();
+        assert!(e.contains("huge.npy") && e.contains("too large"), "{e}");
+    }
+
+    #[test]
+    fn round_trip_and_truncation() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("sub/a.npy");
+        let data: Vec<f32> = (0..6).map(|i| i as f32 * 0.5).collect();
+        write_npy_f32(&path, &[2, 3], &data).unwrap();
+        let (shape, back) = read_npy_f32(&path).unwrap();
+        assert_eq!(shape, vec![2, 3]);
+        assert_eq!(back, data);
+        let bytes = std::fs::read(&path).unwrap();
+        std::fs::write(&path, &bytes[..bytes.len() - 1]).unwrap();
+        let e = read_npy_f32(&path).unwrap_err().to_string();
+        assert!(e.contains("needs 24 bytes, found 23"), "{e}");
+    }
 }

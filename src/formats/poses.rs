@@ -230,11 +230,60 @@ pub fn read_tartanair_poses(path: &Path) -> Result<Vec<Se3>, FormatError> {
 }
 
 fn create(path: &Path) -> Result<std::io::BufWriter<std::fs::File>, FormatError> {
-    if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
-        std::fs::create_dir_all(dir).map_err(|e| FormatError::io(dir, e))?;
+    Ok(std::io::BufWriter::new(super::text::create_file(path)?))
+}
+
+fn quat_xyzw(q: &Quat) -> [f64; 4] {
+    [q.i, q.j, q.k, q.w]
+}
+
+/// One line of a pose file in `format` (with its newline), exactly as the writers below write
+/// it; `stamp` is used by TUM only. `None` for EuRoC, which is an input-only format here.
+pub fn format_pose_line(format: PoseFormat, stamp: f64, p: &Se3) -> Option<String> {
+    match format {
+        PoseFormat::Kitti => {
+            let m = p.to_matrix3x4();
+            let line: Vec<String> = m.iter().map(|v| format!("{v:.12e}")).collect();
+            Some(line.join(" ") + "\n")
+        }
+        PoseFormat::Tum => {
+            let q = quat_xyzw(&p.rotation);
+            let tr = p.translation;
+            Some(format!(
+                "{stamp:.9} {:.12} {:.12} {:.12} {:.12} {:.12} {:.12} {:.12}\n",
+                tr.x, tr.y, tr.z, q[0], q[1], q[2], q[3]
+            ))
+        }
+        PoseFormat::TartanAir => {
+            let ned = pose_ned_from_cam(p);
+            let q = quat_xyzw(&ned.rotation);
+            let t = ned.translation;
+            Some(format!(
+                "{:.15e} {:.15e} {:.15e} {:.15e} {:.15e} {:.15e} {:.15e}\n",
+                t.x, t.y, t.z, q[0], q[1], q[2], q[3]
+            ))
+        }
+        PoseFormat::Euroc => None,
     }
-    let f = std::fs::File::create(path).map_err(|e| FormatError::io(path, e))?;
-    Ok(std::io::BufWriter::new(f))
+}
+
+fn write_lines<'a>(
+    path: &Path,
+    format: PoseFormat,
+    poses: impl Iterator<Item = (f64, &'a Se3)>,
+) -> Result<(), FormatError> {
+    let mut w = create(path)?;
+    for (t, p) in poses {
+        let line = format_pose_line(format, t, p).ok_or_else(|| {
+            FormatError::file(
+                path,
+                "EuRoC is an input-only format: write kitti, tum or tartanair",
+            )
+        })?;
+        w.write_all(line.as_bytes())
+            .map_err(|e| FormatError::io(path, e))?;
+    }
+    w.flush().map_err(|e| FormatError::io(path, e))
 }
 
 /// Writes poses in KITTI format (`%.12e`, 12 per line).
@@ -242,17 +291,7 @@ fn create(path: &Path) -> Result<std::io::BufWriter<std::fs::File>, FormatError>
 /// # Errors
 /// [`FormatError::Io`] if the file cannot be written.
 pub fn write_kitti_poses(path: &Path, poses: &[Se3]) -> Result<(), FormatError> {
-    let mut w = create(path)?;
-    for p in poses {
-        let m = p.to_matrix3x4();
-        let line: Vec<String> = m.iter().map(|v| format!("{v:.12e}")).collect();
-        writeln!(w, "{}", line.join(" ")).map_err(|e| FormatError::io(path, e))?;
-    }
-    w.flush().map_err(|e| FormatError::io(path, e))
-}
-
-fn quat_xyzw(q: &Quat) -> [f64; 4] {
-    [q.i, q.j, q.k, q.w]
+    write_lines(path, PoseFormat::Kitti, poses.iter().map(|p| (0.0, p)))
 }
 
 /// Writes a TUM trajectory.
@@ -260,18 +299,7 @@ fn quat_xyzw(q: &Quat) -> [f64; 4] {
 /// # Errors
 /// [`FormatError::Io`] if the file cannot be written.
 pub fn write_tum(path: &Path, traj: &Trajectory) -> Result<(), FormatError> {
-    let mut w = create(path)?;
-    for (t, p) in traj.iter() {
-        let q = quat_xyzw(&p.rotation);
-        let tr = p.translation;
-        writeln!(
-            w,
-            "{t:.9} {:.12} {:.12} {:.12} {:.12} {:.12} {:.12} {:.12}",
-            tr.x, tr.y, tr.z, q[0], q[1], q[2], q[3]
-        )
-        .map_err(|e| FormatError::io(path, e))?;
-    }
-    w.flush().map_err(|e| FormatError::io(path, e))
+    write_lines(path, PoseFormat::Tum, traj.iter())
 }
 
 /// Writes `world_from_cam` poses (camera axes) as a TartanAir pose file, converting to NED.
@@ -279,19 +307,25 @@ pub fn write_tum(path: &Path, traj: &Trajectory) -> Result<(), FormatError> {
 /// # Errors
 /// [`FormatError::Io`] if the file cannot be written.
 pub fn write_tartanair_poses(path: &Path, poses: &[Se3]) -> Result<(), FormatError> {
-    let mut w = create(path)?;
-    for p in poses {
-        let ned = pose_ned_from_cam(p);
-        let q = quat_xyzw(&ned.rotation);
-        let t = ned.translation;
-        writeln!(
-            w,
-            "{:.15e} {:.15e} {:.15e} {:.15e} {:.15e} {:.15e} {:.15e}",
-            t.x, t.y, t.z, q[0], q[1], q[2], q[3]
-        )
-        .map_err(|e| FormatError::io(path, e))?;
-    }
-    w.flush().map_err(|e| FormatError::io(path, e))
+    write_lines(path, PoseFormat::TartanAir, poses.iter().map(|p| (0.0, p)))
+}
+
+/// Writes a trajectory in `format` so that the file at `path` is at every moment either the
+/// previous one or the complete new one: the lines go to `PATH.tmp` (parent folders created),
+/// which then replaces `path` by a rename. A process killed while writing leaves no partial file.
+///
+/// # Errors
+/// [`FormatError::Io`] naming the file; [`FormatError::File`] for EuRoC (input-only).
+pub fn write_poses_atomic(
+    path: &Path,
+    format: PoseFormat,
+    traj: &Trajectory,
+) -> Result<(), FormatError> {
+    let mut tmp = path.as_os_str().to_owned();
+    tmp.push(".tmp");
+    let tmp = std::path::PathBuf::from(tmp);
+    write_lines(&tmp, format, traj.iter())?;
+    std::fs::rename(&tmp, path).map_err(|e| FormatError::io(path, e))
 }
 
 #[cfg(test)]

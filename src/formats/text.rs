@@ -61,6 +61,27 @@ impl FormatError {
     }
 }
 
+/// Creates the missing parent folders of a file about to be written (`out/demo.txt` creates
+/// `out/`), so that every writer accepts a path into a folder that does not exist yet.
+///
+/// # Errors
+/// [`FormatError::Io`] naming the folder that could not be created.
+pub fn create_parent_dirs(path: &Path) -> Result<(), FormatError> {
+    if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
+        std::fs::create_dir_all(dir).map_err(|e| FormatError::io(dir, e))?;
+    }
+    Ok(())
+}
+
+/// Creates (truncates) `path` for writing after creating its missing parent folders.
+///
+/// # Errors
+/// [`FormatError::Io`] naming the folder or the file.
+pub fn create_file(path: &Path) -> Result<std::fs::File, FormatError> {
+    create_parent_dirs(path)?;
+    std::fs::File::create(path).map_err(|e| FormatError::io(path, e))
+}
+
 /// Reads `path` and yields `(line_number, trimmed_line)` for every line that is not empty and does
 /// not start with `#`. Line numbers are 1-based.
 ///

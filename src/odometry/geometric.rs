@@ -34,7 +34,7 @@ use std::collections::HashMap;
 
 /// Parameters of [`GeometricOdometry`].
 #[derive(Clone, Debug, Serialize, Deserialize)]
-#[serde(default)]
+#[serde(default, deny_unknown_fields)]
 pub struct GeometricConfig {
     /// Most tracks kept.
     pub max_features: usize,

@@ -146,11 +146,17 @@ fn u32_of(v: usize) -> u32 {
 }
 
 impl McapResultWriter<BufWriter<File>> {
-    /// Creates (truncates) `path` and writes the header, schemas and channels.
+    /// Creates (truncates) `path`, and its missing parent folders, and writes the header, schemas and channels.
     ///
     /// # Errors
     /// [`OutputError::Create`] or [`OutputError::Mcap`] naming the file.
     pub fn create(path: &Path, options: McapWriterOptions) -> Result<Self> {
+        if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
+            std::fs::create_dir_all(dir).map_err(|source| OutputError::Create {
+                path: dir.display().to_string(),
+                source,
+            })?;
+        }
         let file = File::create(path).map_err(|source| OutputError::Create {
             path: path.display().to_string(),
             source,

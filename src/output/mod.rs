@@ -1,5 +1,10 @@
-//! Writers of results in formats other tools replay: MCAP bags (feature `mcap`) with the
-//! estimated poses, trajectory snapshots and loop closures.
+//! Writers of results in formats other tools replay: the trajectory file streamed as the run
+//! goes ([`TrajectoryObserver`]) and MCAP bags (feature `mcap`) with the estimated poses,
+//! trajectory snapshots and loop closures.
+
+mod trajectory;
+
+pub use trajectory::{TrajectoryObserver, TrajectoryObserverHandle};
 
 #[cfg(feature = "mcap")]
 pub mod mcap;

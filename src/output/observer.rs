@@ -101,6 +101,11 @@ impl Observer for McapObserver {
                 }
                 result = result.and_then(|()| w.write_path(out.timestamp, &slam.trajectory()));
             }
+            // Close the chunk at every keyframe (after its loop events): a process killed later
+            // keeps everything up to here in complete chunks.
+            if result.is_ok() && out.is_keyframe {
+                result = w.flush();
+            }
             s.record(result);
         });
     }

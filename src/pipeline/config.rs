@@ -3,6 +3,66 @@
 use crate::odometry::GeometricConfig;
 use crate::place_recognition::LoopCloserParams;
 use serde::{Deserialize, Serialize};
+use std::path::{Path, PathBuf};
+
+/// A configuration that cannot be used.
+#[derive(Debug, thiserror::Error)]
+pub enum ConfigError {
+    /// The configuration file cannot be read.
+    #[error("{path}: {source}")]
+    Read {
+        /// The file.
+        path: PathBuf,
+        /// The I/O error.
+        #[source]
+        source: std::io::Error,
+    },
+    /// The TOML is malformed, a value has the wrong type, or a key is unknown (a typo would
+    /// otherwise silently run the default); the parser's message names the key, line and column.
+    #[error("{origin}: invalid configuration: {source}")]
+    Toml {
+        /// The file, or `<string>` for text passed directly.
+        origin: String,
+        /// The TOML parser's error.
+        #[source]
+        source: toml::de::Error,
+    },
+    /// The configuration asks for a backend this build does not include.
+    #[error("{what} needs flowloop built with the `{feature}` feature")]
+    MissingFeature {
+        /// What was asked for.
+        what: &'static str,
+        /// The Cargo feature it needs.
+        feature: &'static str,
+    },
+}
+
+impl SlamConfig {
+    /// Parses a TOML configuration; `origin` names it in errors (a file path, `<string>`).
+    ///
+    /// # Errors
+    /// [`ConfigError::Toml`] naming `origin` and, through the parser's message, the unknown key
+    /// or bad value with its line and column.
+    pub fn from_toml_str(text: &str, origin: &str) -> Result<Self, ConfigError> {
+        toml::from_str(text).map_err(|source| ConfigError::Toml {
+            origin: origin.to_string(),
+            source,
+        })
+    }
+
+    /// Reads a TOML configuration file.
+    ///
+    /// # Errors
+    /// [`ConfigError::Read`] if it cannot be read, [`ConfigError::Toml`] naming the file (and
+    /// the key, line and column) if it is not a valid configuration.
+    pub fn from_toml_file(path: &Path) -> Result<Self, ConfigError> {
+        let text = std::fs::read_to_string(path).map_err(|source| ConfigError::Read {
+            path: path.to_path_buf(),
+            source,
+        })?;
+        Self::from_toml_str(&text, &path.display().to_string())
+    }
+}
 
 /// Which odometry backend runs.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
@@ -50,7 +110,7 @@ impl std::str::FromStr for LoopClosureKind {
 
 /// When a frame becomes a keyframe.
 #[derive(Clone, Debug, Serialize, Deserialize)]
-#[serde(default)]
+#[serde(default, deny_unknown_fields)]
 pub struct KeyframePolicy {
     /// Median feature displacement accumulated since the last keyframe, pixels.
     pub min_parallax_px: f64,
@@ -72,7 +132,7 @@ impl Default for KeyframePolicy {
 
 /// Configuration of a [`super::Slam`].
 #[derive(Clone, Debug, Default, Serialize, Deserialize)]
-#[serde(default)]
+#[serde(default, deny_unknown_fields)]
 pub struct SlamConfig {
     /// Odometry backend.
     pub odometry: OdometryKind,

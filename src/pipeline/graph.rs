@@ -2,7 +2,7 @@
 //! loop edges robustified with graduated non-convexity so a wrong loop is rejected rather than
 //! bending the map.
 
-use super::{GraphBackend, GraphEdge, GraphReport};
+use super::{GraphBackend, GraphEdge, GraphError, GraphReport};
 use crate::geometry::Sim3;
 use crate::pose_graph::{
     Edge, EdgeKind, GncParams, NodeId, PoseGraphSim3, Robust, Solver, SolverParams, Weighting,
@@ -35,34 +35,35 @@ impl Default for Sim3GraphBackend {
 
 impl GraphBackend for Sim3GraphBackend {
     fn optimize(&mut self, poses: &mut [Sim3], edges: &[GraphEdge]) -> Result<GraphReport, String> {
+        self.try_optimize(poses, edges).map_err(|e| e.to_string())
+    }
+
+    fn try_optimize(
+        &mut self,
+        poses: &mut [Sim3],
+        edges: &[GraphEdge],
+    ) -> Result<GraphReport, GraphError> {
         let mut graph = PoseGraphSim3::new();
         for (i, p) in poses.iter().enumerate() {
-            graph
-                .add_node(NodeId(i as u64), *p)
-                .map_err(|e| e.to_string())?;
+            graph.add_node(NodeId(i as u64), *p)?;
         }
-        graph
-            .set_fixed(NodeId(0), true)
-            .map_err(|e| e.to_string())?;
+        graph.set_fixed(NodeId(0), true)?;
         for e in edges {
-            graph
-                .add_edge(Edge {
-                    from: NodeId(e.from as u64),
-                    to: NodeId(e.to as u64),
-                    measurement: e.measurement,
-                    information: e.information,
-                    kind: if e.is_loop {
-                        EdgeKind::Loop
-                    } else {
-                        EdgeKind::Odometry
-                    },
-                })
-                .map_err(|e| e.to_string())?;
+            graph.add_edge(Edge {
+                from: NodeId(e.from as u64),
+                to: NodeId(e.to as u64),
+                measurement: e.measurement,
+                information: e.information,
+                kind: if e.is_loop {
+                    EdgeKind::Loop
+                } else {
+                    EdgeKind::Odometry
+                },
+            })?;
         }
         let report = self
             .solver
-            .solve(&mut graph, &mut crate::pose_graph::NoObserver)
-            .map_err(|e| e.to_string())?;
+            .solve(&mut graph, &mut crate::pose_graph::NoObserver)?;
         poses.copy_from_slice(graph.poses());
         Ok(GraphReport {
             rejected_edges: report.rejected_edges.iter().map(|e| e.0).collect(),

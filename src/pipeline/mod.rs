@@ -20,7 +20,7 @@ mod config;
 mod graph;
 mod observer;
 
-pub use config::{KeyframePolicy, LoopClosureKind, OdometryKind, SlamConfig};
+pub use config::{ConfigError, KeyframePolicy, LoopClosureKind, OdometryKind, SlamConfig};
 pub use graph::Sim3GraphBackend;
 pub use observer::{Observer, StageTimings};
 
@@ -43,7 +43,7 @@ pub enum PipelineError {
     Place(#[from] PlaceError),
     /// The pose graph could not be optimised.
     #[error("pose graph: {0}")]
-    Graph(String),
+    Graph(#[source] GraphError),
     /// Frames must arrive with increasing indices.
     #[error("frame {got} arrived after frame {last}")]
     OutOfOrder {
@@ -52,9 +52,9 @@ pub enum PipelineError {
         /// The offending index.
         got: usize,
     },
-    /// The configuration asks for something this build cannot do.
+    /// The configuration cannot be read or asks for something this build cannot do.
     #[error("configuration: {0}")]
-    Config(String),
+    Config(#[from] ConfigError),
     /// Writing a result file failed.
     #[error(transparent)]
     Write(#[from] crate::pose_graph::PoseGraphError),
@@ -91,6 +91,20 @@ pub struct GraphReport {
     pub final_cost: f64,
 }
 
+/// Why a [`GraphBackend`] could not optimise the keyframe graph.
+#[derive(Debug, thiserror::Error)]
+pub enum GraphError {
+    /// The pose-graph module refused the graph or its solver failed.
+    #[error(transparent)]
+    PoseGraph(#[from] crate::pose_graph::PoseGraphError),
+    /// Another backend's error.
+    #[error(transparent)]
+    Backend(Box<dyn std::error::Error + Send + Sync>),
+    /// A backend that reports a message only ([`GraphBackend::optimize`]).
+    #[error("{0}")]
+    Message(String),
+}
+
 /// A pose-graph optimiser for the keyframe graph (the `pose_graph` module implements it).
 pub trait GraphBackend: Send {
     /// Optimises keyframe poses `world_from_kf` in place, given all edges; keyframe 0 is fixed.
@@ -98,6 +112,20 @@ pub trait GraphBackend: Send {
     /// # Errors
     /// A message if the solver fails.
     fn optimize(&mut self, poses: &mut [Sim3], edges: &[GraphEdge]) -> Result<GraphReport, String>;
+
+    /// [`Self::optimize`] with a typed error; the pipeline calls this one. The default wraps the
+    /// message of [`Self::optimize`]; backends with a typed error override it (and implement
+    /// `optimize` through it).
+    ///
+    /// # Errors
+    /// [`GraphError`] if the solver fails. On error `poses` must be left as they were.
+    fn try_optimize(
+        &mut self,
+        poses: &mut [Sim3],
+        edges: &[GraphEdge],
+    ) -> Result<GraphReport, GraphError> {
+        self.optimize(poses, edges).map_err(GraphError::Message)
+    }
 }
 
 /// Output of [`Slam::process`] for one frame.
@@ -131,6 +159,9 @@ struct FrameRecord {
     kf_from_cam: Se3,
     odom_world_from_cam: Se3,
     ground_truth: Option<Se3>,
+    /// The odometry measured no translation at this frame (it held the pose: tracking lost, or
+    /// no motion).
+    held: bool,
 }
 
 #[derive(Clone, Copy, Debug)]
@@ -160,6 +191,33 @@ pub struct SlamResult {
     pub loop_closures: Vec<LoopClosure>,
     /// Edges rejected by the last optimisation.
     pub rejected_edges: Vec<usize>,
+    /// Frames after the first at which the odometry measured no translation
+    /// ([`crate::odometry::ScaleSource::None`]: it held the pose because tracking failed or the
+    /// camera did not move).
+    pub odometry_held: usize,
+}
+
+impl SlamResult {
+    /// A sentence in the user's terms when the odometry held the pose on most frames ("odometry
+    /// lost on 99 of 100 frames ..."), the usual reason a run's trajectory is unusable; `None`
+    /// when it measured motion on at least half of the frames.
+    pub fn odometry_warning(&self) -> Option<String> {
+        let n = self.trajectory.len();
+        let measured = n.saturating_sub(1);
+        (measured > 0 && 2 * self.odometry_held > measured).then(|| {
+            format!(
+                "odometry lost (no motion measured, pose held) on {} of {} frames: the \
+                 trajectory {}",
+                self.odometry_held,
+                measured,
+                if self.odometry_held == measured {
+                    "stays at the first pose"
+                } else {
+                    "is mostly held in place"
+                }
+            )
+        })
+    }
 }
 
 /// Builds a [`Slam`] from a configuration and optional stage backends.
@@ -186,11 +244,17 @@ impl SlamBuilder {
     /// A builder from a TOML configuration file's text.
     ///
     /// # Errors
-    /// [`PipelineError::Config`] with the TOML parser's message.
+    /// [`PipelineError::Config`] with the TOML parser's message (an unknown key is an error).
     pub fn from_toml(text: &str) -> Result<Self> {
-        let config: SlamConfig =
-            toml::from_str(text).map_err(|e| PipelineError::Config(e.to_string()))?;
-        Ok(Self::new(config))
+        Ok(Self::new(SlamConfig::from_toml_str(text, "<string>")?))
+    }
+
+    /// A builder from a TOML configuration file.
+    ///
+    /// # Errors
+    /// [`PipelineError::Config`] naming the file, and the key, line and column of the problem.
+    pub fn from_toml_file(path: &std::path::Path) -> Result<Self> {
+        Ok(Self::new(SlamConfig::from_toml_file(path)?))
     }
 
     /// Uses this odometry backend instead of the one the configuration names.
@@ -240,10 +304,11 @@ impl SlamBuilder {
                 }
                 #[cfg(not(feature = "learned"))]
                 OdometryKind::Learned => {
-                    return Err(PipelineError::Config(
-                        "the learned odometry needs flowloop built with the `learned` feature"
-                            .into(),
-                    ));
+                    return Err(ConfigError::MissingFeature {
+                        what: "the learned odometry",
+                        feature: "learned",
+                    }
+                    .into());
                 }
             },
         };
@@ -385,9 +450,37 @@ impl Slam {
 
     /// Processes one frame.
     ///
+    /// A frame is applied completely or not at all: on error the trajectory, keyframes, graph
+    /// edges, loop closures and keyframe-policy state are those before the call, no observer was
+    /// called, and the caller may go on with the next frame. Only the stage backends' own state
+    /// cannot be rolled back: the odometry has seen the frame (so its pose stays available as the
+    /// odometry's reference for the next frames), and a loop closer that succeeded before the
+    /// graph optimisation failed keeps the keyframe in its database (its loops to that frame
+    /// are then skipped, as it is not a keyframe of the graph).
+    ///
     /// # Errors
     /// [`PipelineError`] if a stage fails or frames arrive out of order.
     pub fn process(&mut self, frame: &Frame) -> Result<FrameOutput> {
+        let checkpoint = (
+            self.keyframes.len(),
+            self.edges.len(),
+            self.loops.len(),
+            self.parallax_since_keyframe,
+        );
+        let result = self.process_inner(frame);
+        if result.is_err() {
+            let (keyframes, edges, loops, parallax) = checkpoint;
+            self.keyframes.truncate(keyframes);
+            self.edges.truncate(edges);
+            self.loops.truncate(loops);
+            self.parallax_since_keyframe = parallax;
+            // `self.reference` is deliberately kept: it mirrors the odometry backend, which has
+            // already moved on to this frame.
+        }
+        result
+    }
+
+    fn process_inner(&mut self, frame: &Frame) -> Result<FrameOutput> {
         if let Some(last) = self.frames.last()
             && frame.index <= last.index
         {
@@ -439,6 +532,11 @@ impl Slam {
                 loop_closures = lc.process_keyframe(&info, frame)?;
                 timings.place_ms = ms_since(t1);
             }
+            // A loop to a frame that is not a keyframe of the graph (one a failed frame left
+            // in the closer's database) cannot become an edge, and is dropped.
+            loop_closures.retain(|l| {
+                self.keyframe_id(l.matched).is_some() && self.keyframe_id(l.query).is_some()
+            });
             if !loop_closures.is_empty() {
                 for l in &loop_closures {
                     let (Some(from), Some(to)) =
@@ -469,6 +567,9 @@ impl Slam {
             kf_from_cam: kf_odom.inverse() * odom_pose,
             odom_world_from_cam: odom_pose,
             ground_truth: frame.world_from_cam,
+            held: est
+                .as_ref()
+                .is_some_and(|e| e.scale == crate::odometry::ScaleSource::None),
         });
         timings.total_ms = ms_since(t0);
         let out = FrameOutput {
@@ -530,7 +631,7 @@ impl Slam {
         };
         let mut poses: Vec<Sim3> = self.keyframes.iter().map(|k| k.world_from_kf).collect();
         let report = graph
-            .optimize(&mut poses, &self.edges)
+            .try_optimize(&mut poses, &self.edges)
             .map_err(PipelineError::Graph)?;
         for (k, p) in self.keyframes.iter_mut().zip(poses) {
             k.world_from_kf = p;
@@ -574,6 +675,7 @@ impl Slam {
             edges: std::mem::take(&mut self.edges),
             loop_closures: std::mem::take(&mut self.loops),
             rejected_edges: std::mem::take(&mut self.rejected),
+            odometry_held: self.frames.iter().filter(|f| f.held).count(),
         };
         for o in &mut self.observers {
             o.on_finish(&result);
@@ -622,4 +724,56 @@ fn odometry_information() -> Mat7 {
     Mat7::from_diagonal(&crate::geometry::Vec7::from_column_slice(&[
         1.0e2, 1.0e2, 1.0e2, 1.0e4, 1.0e4, 1.0e4, 1.0e2,
     ]))
+}
+
+/// The ground-truth evaluation of a run ([`evaluate_run`]).
+#[derive(Clone, Debug)]
+pub struct RunEvaluation {
+    /// The alignment used: Sim(3), or none when Sim(3) was not possible.
+    pub alignment: crate::eval::Alignment,
+    /// Why the Sim(3) alignment was not possible (then the errors are unaligned), e.g. the
+    /// estimated positions are constant because the odometry held the pose on every frame.
+    pub sim3_failure: Option<String>,
+    /// APE of the odometry-only trajectory.
+    pub odometry: crate::eval::Evaluation,
+    /// APE of the loop-corrected trajectory.
+    pub corrected: crate::eval::Evaluation,
+}
+
+/// APE of the odometry-only and the corrected trajectories of a run against the ground truth the
+/// frames carried, Sim(3)-aligned (monocular scale); when the estimate is degenerate for
+/// Umeyama (constant or collinear positions) the unaligned errors instead, with the reason.
+/// `None` without ground truth (or with fewer than 3 frames).
+///
+/// # Errors
+/// [`crate::eval::EvalError`] for failures other than a degenerate alignment.
+pub fn evaluate_run(r: &SlamResult) -> Result<Option<RunEvaluation>, crate::eval::EvalError> {
+    use crate::eval::{Alignment, EvalConfig, EvalError, evaluate_trajectories};
+    let Some(gt) = &r.ground_truth else {
+        return Ok(None);
+    };
+    if gt.len() < 3 {
+        return Ok(None);
+    }
+    let with = |alignment| -> Result<_, EvalError> {
+        let cfg = EvalConfig {
+            alignment,
+            ..EvalConfig::default()
+        };
+        Ok((
+            evaluate_trajectories(gt, &r.odometry_trajectory, &cfg)?,
+            evaluate_trajectories(gt, &r.trajectory, &cfg)?,
+        ))
+    };
+    let (alignment, sim3_failure, (odometry, corrected)) = match with(Alignment::Sim3) {
+        Ok(e) => (Alignment::Sim3, None, e),
+        Err(EvalError::Degenerate(why)) => (Alignment::None, Some(why), with(Alignment::None)?),
+        Err(e) => return Err(e),
+    };
+    Ok(Some(RunEvaluation {
+        alignment,
+        sim3_failure,
+        odometry,
+        corrected,
+    }))
 }

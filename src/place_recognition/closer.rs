@@ -18,7 +18,7 @@ use crate::input::Frame;
 
 /// Parameters of [`DescriptorLoopCloser`].
 #[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
-#[serde(default)]
+#[serde(default, deny_unknown_fields)]
 pub struct LoopCloserParams {
     /// Retrieval candidates verified per keyframe.
     pub candidates: usize,

@@ -476,6 +476,7 @@ impl DescriptorDatabase {
         for x in &self.data {
             buf.extend_from_slice(&x.to_le_bytes());
         }
+        crate::formats::create_parent_dirs(path)?;
         std::fs::write(path, buf).map_err(|e| FormatError::io(path, e))?;
         Ok(())
     }

@@ -37,7 +37,7 @@ const CODE_CHUNK: usize = 4096;
 
 /// Parameters of [`CompressedIndex::build`].
 #[derive(Clone, Copy, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
-#[serde(default)]
+#[serde(default, deny_unknown_fields)]
 pub struct IndexParams {
     /// Dimension after PCA.
     pub dims: usize,

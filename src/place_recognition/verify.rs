@@ -50,7 +50,7 @@ use rand::SeedableRng;
 
 /// Parameters of feature extraction and verification.
 #[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
-#[serde(default)]
+#[serde(default, deny_unknown_fields)]
 pub struct VerifyParams {
     /// ORB keypoints per keyframe.
     pub orb_keypoints: usize,

@@ -57,6 +57,8 @@ trait G2oPose<const D: usize>: PoseVariable<D> {
     const VERTEX: &'static str;
     const EDGE: &'static str;
     const VERTEX_VALUES: usize;
+    /// Leading entries of the tangent that are translation (the rest is rotation).
+    const TRANSLATION_DIM: usize;
     fn parse_pose(v: &[f64]) -> Result<Self, String>;
     fn format_pose(&self, out: &mut String);
 }
@@ -65,6 +67,7 @@ impl G2oPose<3> for Se2 {
     const VERTEX: &'static str = "VERTEX_SE2";
     const EDGE: &'static str = "EDGE_SE2";
     const VERTEX_VALUES: usize = 3;
+    const TRANSLATION_DIM: usize = 2;
     fn parse_pose(v: &[f64]) -> Result<Self, String> {
         Ok(Se2::new(v[2], v[0], v[1]))
     }
@@ -81,6 +84,7 @@ impl G2oPose<6> for Se3 {
     const VERTEX: &'static str = "VERTEX_SE3:QUAT";
     const EDGE: &'static str = "EDGE_SE3:QUAT";
     const VERTEX_VALUES: usize = 7;
+    const TRANSLATION_DIM: usize = 3;
     fn parse_pose(v: &[f64]) -> Result<Self, String> {
         let q = na::Quaternion::new(v[6], v[3], v[4], v[5]);
         let norm = q.norm();
@@ -122,9 +126,52 @@ fn parse_id(path: &Path, line: usize, tok: Option<&str>, what: &str) -> Result<u
     })
 }
 
+/// The block-diagonal part of an information matrix: the translation block (the first `t`
+/// rows and columns) and the rotation block, with the coupling between them set to zero.
+fn without_coupling<const D: usize>(
+    info: &na::SMatrix<f64, D, D>,
+    t: usize,
+) -> na::SMatrix<f64, D, D> {
+    let mut b = *info;
+    for r in 0..D {
+        for c in 0..D {
+            if (r < t) != (c < t) {
+                b[(r, c)] = 0.0;
+            }
+        }
+    }
+    b
+}
+
+/// What [`read_g2o_with_report`] accepted with a change.
+#[derive(Clone, Debug, Default, PartialEq, Eq)]
+pub struct G2oReadReport {
+    /// The file.
+    pub path: std::path::PathBuf,
+    /// 1-based lines of edges whose full information matrix is indefinite while its translation
+    /// and rotation blocks are each positive definite: the coupling between the blocks was
+    /// dropped (the blocks, and so the SE-Sync isotropic weights, are kept exactly).
+    pub coupling_dropped: Vec<usize>,
+}
+
+impl G2oReadReport {
+    /// One warning line summarising the changes (file, first line, count), or `None`.
+    pub fn warning(&self) -> Option<String> {
+        let first = self.coupling_dropped.first()?;
+        Some(format!(
+            "{}:{first}: {} edge information matrices are indefinite with positive-definite \
+             translation and rotation blocks (first at this line); their translation-rotation \
+             coupling was dropped",
+            self.path.display(),
+            self.coupling_dropped.len()
+        ))
+    }
+}
+
 fn read_typed<V: G2oPose<D>, const D: usize>(
     path: &Path,
     lines: &[(usize, String)],
+    report: &mut G2oReadReport,
 ) -> Result<PoseGraph<V, D>, PoseGraphError> {
     let mut vertices: Vec<(usize, u64, V)> = Vec::new();
     let mut edges: Vec<RawEdge<V, D>> = Vec::new();
@@ -157,12 +204,32 @@ fn read_typed<V: G2oPose<D>, const D: usize>(
                 }
             }
             if let Err(min) = check_information(&info) {
-                return Err(FormatError::line(
-                    path,
-                    ln,
-                    format!("information matrix is not positive definite (smallest eigenvalue {min:.3e})"),
-                )
-                .into());
+                // SE-Sync and GTSAM read files (SE-Sync's `cubicle`) whose full information is
+                // indefinite only through the translation-rotation coupling: the isotropic
+                // weights need the diagonal blocks alone, so when both are positive definite
+                // the coupling is dropped (which keeps those blocks, and with them the SE-Sync
+                // objective, exactly) and the edge is reported. Anything else stays an error.
+                let dropped = min
+                    .is_finite()
+                    .then(|| without_coupling(&info, V::TRANSLATION_DIM))
+                    .filter(|b| check_information(b).is_ok());
+                match dropped {
+                    Some(b) => {
+                        info = b;
+                        report.coupling_dropped.push(ln);
+                    }
+                    None => {
+                        return Err(FormatError::line(
+                            path,
+                            ln,
+                            format!(
+                                "information matrix is not positive definite (smallest eigenvalue \
+                                 {min:.3e}); its translation or rotation block is not positive definite either"
+                            ),
+                        )
+                        .into());
+                    }
+                }
             }
             if from == to {
                 return Err(FormatError::line(
@@ -258,8 +325,23 @@ fn read_typed<V: G2oPose<D>, const D: usize>(
 /// [`PoseGraphError::Format`] with the file and line of the first problem: unreadable file,
 /// unknown or mixed element types, wrong number of values, non-numbers, non-unit quaternions,
 /// information matrices that are not symmetric positive definite, edges to undefined vertices,
-/// duplicate vertices.
+/// duplicate vertices. An edge whose information is indefinite only through its
+/// translation-rotation coupling is accepted with the coupling dropped
+/// ([`read_g2o_with_report`] says which).
 pub fn read_g2o(path: &Path) -> Result<G2oGraph, PoseGraphError> {
+    read_g2o_with_report(path).map(|(g, _)| g)
+}
+
+/// [`read_g2o`], also returning what was accepted with a change ([`G2oReadReport`]; print its
+/// [`G2oReadReport::warning`]).
+///
+/// # Errors
+/// As [`read_g2o`].
+pub fn read_g2o_with_report(path: &Path) -> Result<(G2oGraph, G2oReadReport), PoseGraphError> {
+    let mut report = G2oReadReport {
+        path: path.to_path_buf(),
+        ..G2oReadReport::default()
+    };
     let lines = data_lines(path)?;
     let mut dim = None;
     for (ln, text) in &lines {
@@ -282,11 +364,12 @@ pub fn read_g2o(path: &Path) -> Result<G2oGraph, PoseGraphError> {
             break;
         }
     }
-    match dim {
-        Some(Dim::Two) => Ok(G2oGraph::Se2(read_typed::<Se2, 3>(path, &lines)?)),
-        Some(Dim::Three) => Ok(G2oGraph::Se3(read_typed::<Se3, 6>(path, &lines)?)),
-        None => Err(FormatError::file(path, "no vertices or edges").into()),
-    }
+    let graph = match dim {
+        Some(Dim::Two) => G2oGraph::Se2(read_typed::<Se2, 3>(path, &lines, &mut report)?),
+        Some(Dim::Three) => G2oGraph::Se3(read_typed::<Se3, 6>(path, &lines, &mut report)?),
+        None => return Err(FormatError::file(path, "no vertices or edges").into()),
+    };
+    Ok((graph, report))
 }
 
 fn format_typed<V: G2oPose<D>, const D: usize>(graph: &PoseGraph<V, D>) -> String {
@@ -327,5 +410,6 @@ pub fn format_g2o(graph: &G2oGraph) -> String {
 /// # Errors
 /// [`PoseGraphError::Format`] ([`FormatError::Io`]) if the file cannot be written.
 pub fn write_g2o(path: &Path, graph: &G2oGraph) -> Result<(), PoseGraphError> {
+    crate::formats::create_parent_dirs(path)?;
     std::fs::write(path, format_g2o(graph)).map_err(|e| FormatError::io(path, e).into())
 }

@@ -44,7 +44,7 @@ mod summary;
 mod variable;
 
 pub use convex::{ConvexSolveInfo, RobustInitReport, robust_convex_initialization};
-pub use g2o::{G2oGraph, format_g2o, read_g2o, write_g2o};
+pub use g2o::{G2oGraph, G2oReadReport, format_g2o, read_g2o, read_g2o_with_report, write_g2o};
 pub use graph::{Edge, EdgeId, EdgeKind, NodeId, PoseGraph, Prior};
 pub use init::{InitMethod, chordal_initialization, initialize, odometry_initialization};
 pub use objective::{chi2, sesync_objective};

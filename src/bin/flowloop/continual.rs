@@ -177,6 +177,7 @@ pub fn run(args: Args) -> Result<()> {
 
     if let Some(path) = &args.plot {
         let img = report::plot(&result, args.stage_n);
+        flowloop::formats::create_parent_dirs(path)?;
         img.save(path)
             .with_context(|| format!("writing {}", path.display()))?;
         eprintln!("plot written to {}", path.display());
@@ -201,6 +202,7 @@ pub fn run(args: Args) -> Result<()> {
         }
         let text = serde_json::to_string_pretty(&v)?;
         if let Some(path) = &args.save_json {
+            flowloop::formats::create_parent_dirs(path)?;
             std::fs::write(path, &text).with_context(|| format!("writing {}", path.display()))?;
         }
         if args.json {

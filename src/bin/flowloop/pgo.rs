@@ -4,7 +4,7 @@ use anyhow::{Context, Result};
 use clap::ValueEnum;
 use flowloop::pose_graph::{
     G2oGraph, GncParams, InitMethod, Robust, RobustKernel, SolverParams, Weighting, chi2_99,
-    optimize_g2o, read_g2o, write_g2o,
+    optimize_g2o, read_g2o_with_report, write_g2o,
 };
 use std::path::PathBuf;
 
@@ -79,7 +79,10 @@ pub struct Args {
 
 /// Runs the subcommand.
 pub fn run(args: Args) -> Result<()> {
-    let mut graph = read_g2o(&args.input)?;
+    let (mut graph, report) = read_g2o_with_report(&args.input)?;
+    if let Some(w) = report.warning() {
+        eprintln!("warning: {w}");
+    }
     let dof = match graph {
         G2oGraph::Se2(_) => 3,
         G2oGraph::Se3(_) => 6,

@@ -2,12 +2,15 @@
 
 use anyhow::{Context, Result, bail};
 use flowloop::eval;
-use flowloop::formats::{PoseFormat, write_kitti_poses, write_tum};
+use flowloop::formats::PoseFormat;
 use flowloop::input::{FrameSource, ImageFolder, KittiSequence, TartanAirSequence};
-use flowloop::pipeline::{LoopClosureKind, OdometryKind, SlamBuilder, SlamConfig, SlamResult};
+use flowloop::output::{TrajectoryObserver, TrajectoryObserverHandle};
+use flowloop::pipeline::{LoopClosureKind, OdometryKind, SlamBuilder, SlamConfig, evaluate_run};
 use flowloop::synth::{Condition, SynthConfig, SynthSequence, TrajectoryKind};
 use indicatif::{ProgressBar, ProgressStyle};
 use std::path::PathBuf;
+use std::sync::Arc;
+use std::sync::atomic::{AtomicUsize, Ordering};
 
 /// Kinds of input.
 #[derive(Clone, Copy, Debug, clap::ValueEnum)]
@@ -131,7 +134,10 @@ mod recording {
         /// The observer to attach and the recording, if the arguments ask for one.
         pub fn open(a: &Args) -> Result<Option<(Box<dyn Observer>, Self)>> {
             let sink = match (&a.rrd, &a.connect) {
-                (Some(path), _) => RerunSink::File(path.clone()),
+                (Some(path), _) => {
+                    flowloop::formats::create_parent_dirs(path)?;
+                    RerunSink::File(path.clone())
+                }
                 (None, Some(url)) => RerunSink::Connect(
                     url.clone()
                         .unwrap_or_else(|| DEFAULT_CONNECT_URL.to_string()),
@@ -218,36 +224,20 @@ fn open_source(a: &Args) -> Result<Box<dyn FrameSource>> {
     })
 }
 
-fn write_trajectory(path: &std::path::Path, format: PoseFormat, r: &SlamResult) -> Result<()> {
-    match format {
-        PoseFormat::Kitti => write_kitti_poses(path, r.trajectory.poses())?,
-        PoseFormat::Tum => write_tum(path, &r.trajectory)?,
-        PoseFormat::TartanAir => {
-            flowloop::formats::write_tartanair_poses(path, r.trajectory.poses())?
-        }
-        PoseFormat::Euroc => {
-            bail!("EuRoC is an input-only format here: write kitti, tum or tartanair")
-        }
+/// SIGINT / SIGTERM: the first one asks the run to stop after the current frame (the outputs
+/// are then finished as on a normal end); a second one ends the process at once.
+fn stop_on_signals() -> Result<Arc<AtomicUsize>> {
+    use signal_hook::consts::{SIGINT, SIGTERM};
+    let stop = Arc::new(AtomicUsize::new(0));
+    for sig in [SIGINT, SIGTERM] {
+        let armed = Arc::new(std::sync::atomic::AtomicBool::new(false));
+        signal_hook::flag::register_conditional_shutdown(sig, 128 + sig, armed.clone())
+            .context("installing the signal handler")?;
+        signal_hook::flag::register(sig, armed).context("installing the signal handler")?;
+        signal_hook::flag::register_usize(sig, stop.clone(), sig as usize)
+            .context("installing the signal handler")?;
     }
-    Ok(())
-}
-
-/// Sim(3)-aligned APE of the odometry-only and the corrected trajectories, when ground truth
-/// exists.
-fn evaluate(r: &SlamResult) -> Result<Option<(eval::Evaluation, eval::Evaluation)>> {
-    let Some(gt) = &r.ground_truth else {
-        return Ok(None);
-    };
-    if gt.len() < 3 {
-        return Ok(None);
-    }
-    let cfg = eval::EvalConfig {
-        alignment: eval::Alignment::Sim3,
-        ..eval::EvalConfig::default()
-    };
-    let odo = eval::evaluate_trajectories(gt, &r.odometry_trajectory, &cfg)?;
-    let cor = eval::evaluate_trajectories(gt, &r.trajectory, &cfg)?;
-    Ok(Some((odo, cor)))
+    Ok(stop)
 }
 
 fn rmse(e: &eval::Evaluation) -> f64 {
@@ -260,11 +250,7 @@ fn rmse(e: &eval::Evaluation) -> f64 {
 /// Runs `flowloop run`.
 pub fn run(a: Args) -> Result<()> {
     let mut config: SlamConfig = match &a.config {
-        Some(p) => {
-            let text = std::fs::read_to_string(p).with_context(|| p.display().to_string())?;
-            toml::from_str(&text)
-                .with_context(|| format!("{}: invalid configuration", p.display()))?
-        }
+        Some(p) => SlamConfig::from_toml_file(p)?,
         None => SlamConfig::default(),
     };
     if let Some(o) = a.odometry {
@@ -279,6 +265,16 @@ pub fn run(a: Args) -> Result<()> {
         .len_hint()
         .map(|n| a.max_frames.map_or(n, |m| m.min(n)));
     let mut builder = SlamBuilder::new(config);
+    // The trajectory is written as the run goes (a line per frame) and rewritten with the
+    // corrected poses at the end, so that an interrupted run keeps what it processed.
+    let trajectory_out = match &a.out {
+        Some(path) => {
+            let (observer, handle) = TrajectoryObserver::create(path, a.format)?;
+            builder = builder.observer(Box::new(observer));
+            Some(handle)
+        }
+        None => None,
+    };
     let mcap_out = match &a.mcap_out {
         #[cfg(feature = "mcap")]
         Some(path) => {
@@ -299,6 +295,7 @@ pub fn run(a: Args) -> Result<()> {
         None => None,
     };
     let mut slam = builder.build()?;
+    let stop = stop_on_signals()?;
     let bar = ProgressBar::new(total.unwrap_or(0) as u64);
     bar.set_style(
         ProgressStyle::with_template("{bar:30} {pos}/{len} {per_sec} {msg}")
@@ -306,7 +303,12 @@ pub fn run(a: Args) -> Result<()> {
     );
     let start = std::time::Instant::now();
     let mut failure = None;
+    let mut signal = 0;
     for frame in source.take(a.max_frames.unwrap_or(usize::MAX)) {
+        signal = stop.load(Ordering::Relaxed);
+        if signal != 0 {
+            break;
+        }
         let step = frame
             .map_err(anyhow::Error::from)
             .and_then(|f| Ok(slam.process(&f)?));
@@ -325,31 +327,68 @@ pub fn run(a: Args) -> Result<()> {
             }
         }
     }
+    if signal == 0 {
+        signal = stop.load(Ordering::Relaxed);
+    }
     bar.finish_and_clear();
     let seconds = start.elapsed().as_secs_f64();
+    // What was processed is written even if a frame failed or the run was interrupted.
     let result = slam.finish();
     let recorded = recording.map(recording::Recording::finish).transpose();
-    // What was processed is written even if a frame failed.
-    if let Some(out) = &a.out {
-        write_trajectory(out, a.format, &result)?;
-    }
+    let written = trajectory_out
+        .map(TrajectoryObserverHandle::finish)
+        .transpose();
     if let Some(path) = &a.g2o {
         flowloop::pipeline::write_graph_g2o(path, &result)?;
     }
+    #[cfg(feature = "mcap")]
+    let mcap_finished = mcap_out
+        .map(flowloop::output::McapObserverHandle::finish)
+        .transpose();
+    #[cfg(not(feature = "mcap"))]
+    let mcap_finished: Result<Option<()>> = Ok(mcap_out);
     let n = result.trajectory.len();
-    let evals = if a.eval { evaluate(&result)? } else { None };
+    let odometry_warning = result.odometry_warning();
+    if let Some(w) = &odometry_warning {
+        eprintln!("warning: {w}");
+    }
+    // An evaluation that cannot be computed is reported, and the outputs are kept.
+    let evals = if a.eval {
+        evaluate_run(&result).unwrap_or_else(|e| {
+            eprintln!("warning: --eval: {e}");
+            None
+        })
+    } else {
+        None
+    };
     if a.json {
         let mut j = serde_json::json!({
             "frames": n,
             "keyframes": result.keyframes.len(),
             "loop_closures": result.loop_closures.len(),
             "rejected_edges": result.rejected_edges,
+            "odometry_held_frames": result.odometry_held,
             "seconds": seconds,
             "frames_per_second": n as f64 / seconds.max(1e-9),
         });
-        if let Some((odo, cor)) = &evals {
-            j["ape_sim3_odometry"] = eval::report::json(odo);
-            j["ape_sim3"] = eval::report::json(cor);
+        if let Some(w) = &odometry_warning {
+            j["warning"] = w.clone().into();
+        }
+        if signal != 0 {
+            j["interrupted_by_signal"] = signal.into();
+        }
+        if let Some(ev) = &evals {
+            match &ev.sim3_failure {
+                None => {
+                    j["ape_sim3_odometry"] = eval::report::json(&ev.odometry);
+                    j["ape_sim3"] = eval::report::json(&ev.corrected);
+                }
+                Some(why) => {
+                    j["sim3_alignment_failed"] = why.clone().into();
+                    j["ape_unaligned_odometry"] = eval::report::json(&ev.odometry);
+                    j["ape_unaligned"] = eval::report::json(&ev.corrected);
+                }
+            }
         }
         println!("{}", serde_json::to_string_pretty(&j)?);
     } else {
@@ -359,17 +398,25 @@ pub fn run(a: Args) -> Result<()> {
             result.keyframes.len(),
             result.loop_closures.len()
         );
-        if let Some((odo, cor)) = &evals {
-            println!(
+        match &evals {
+            Some(ev) if ev.sim3_failure.is_none() => println!(
                 "Sim(3) ATE: odometry only {:.4} m, after loop closure {:.4} m ({} poses)",
-                rmse(odo),
-                rmse(cor),
+                rmse(&ev.odometry),
+                rmse(&ev.corrected),
                 n
-            );
-        } else if a.eval {
-            println!("no ground truth to evaluate against");
+            ),
+            Some(ev) => println!(
+                "Sim(3) alignment not possible ({}); unaligned ATE: odometry only {:.4} m, after \
+                 loop closure {:.4} m ({} poses)",
+                ev.sim3_failure.as_deref().unwrap_or_default(),
+                rmse(&ev.odometry),
+                rmse(&ev.corrected),
+                n
+            ),
+            None if a.eval => println!("no ground truth to evaluate against"),
+            None => {}
         }
-        if let Some(out) = &a.out {
+        if let (Some(out), Ok(_)) = (&a.out, &written) {
             println!("trajectory written to {}", out.display());
         }
         if let Some(path) = &a.g2o {
@@ -383,15 +430,15 @@ pub fn run(a: Args) -> Result<()> {
             );
         }
     }
-    #[cfg(feature = "mcap")]
-    if let Some(handle) = mcap_out {
-        handle.finish()?;
-    }
-    #[cfg(not(feature = "mcap"))]
-    let _: Option<()> = mcap_out;
     if let Some(e) = failure {
         return Err(e.context(format!("stopped after {n} frames")));
     }
+    written?;
+    mcap_finished?;
     recorded?;
+    if signal != 0 {
+        eprintln!("interrupted by signal {signal} after {n} frames; the outputs are complete");
+        std::process::exit(128 + signal as i32);
+    }
     Ok(())
 }

@@ -296,3 +296,74 @@ impl Describer for TripleHeadDescriber {
         Ok(out)
     }
 }
+
+#[cfg(test)]
+mod tests {
+    #![allow(clippy::unwrap_used)]
+    use super::*;
+
+    /// A weight file whose metadata holds `cfg` over the tensors of a valid student.
+    fn weights_with_config(cfg: &VprNetConfig, path: &Path) {
+        let varmap = VarMap::new();
+        let vb = VarBuilder::from_varmap(&varmap, DType::F32, &Device::Cpu);
+        VprNet::new(vb.pp("student"), &VprNetConfig::student()).unwrap();
+        save_weights(&varmap, &["student"], cfg, path).unwrap();
+    }
+
+    #[test]
+    fn zero_window_in_metadata_is_an_error_not_a_panic() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("w.safetensors");
+        let good = VprNetConfig::student();
+        weights_with_config(&good, &path);
+        let (cfg, nets) = load_networks(&path).unwrap();
+        assert_eq!((cfg, nets.len()), (good.clone(), 1));
+        for (field, bad) in [
+            (
+                "window",
+                VprNetConfig {
+                    window: 0,
+                    ..good.clone()
+                },
+            ),
+            (
+                "sr",
+                VprNetConfig {
+                    sr: vec![4, 0, 1],
+                    ..good.clone()
+                },
+            ),
+            (
+                "input",
+                VprNetConfig {
+                    input_height: 0,
+                    ..good.clone()
+                },
+            ),
+            (
+                "stages",
+                VprNetConfig {
+                    dims: vec![16; 70],
+                    depths: vec![1; 70],
+                    heads: vec![1; 70],
+                    sr: vec![1; 70],
+                    ..good.clone()
+                },
+            ),
+            (
+                "too large",
+                VprNetConfig {
+                    mlp_ratio: usize::MAX,
+                    ..good.clone()
+                },
+            ),
+        ] {
+            weights_with_config(&bad, &path);
+            let e = load_networks(&path).unwrap_err().to_string();
+            assert!(
+                e.contains("w.safetensors") && e.contains(field),
+                "{field}: {e}"
+            );
+        }
+    }
+}

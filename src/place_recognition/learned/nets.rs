@@ -127,6 +127,51 @@ impl VprNetConfig {
         if n == 0 || self.depths.len() != n || self.heads.len() != n || self.sr.len() != n {
             return Err("dims, depths, heads and sr must have the same non-zero length".into());
         }
+        // Every size below comes from outside (a weight file's metadata): a zero or huge value
+        // must be an error here, never a division by zero or a shift overflow later.
+        if n > 8 {
+            return Err(format!("{n} stages (at most 8)"));
+        }
+        const MAX: usize = 1 << 16;
+        let small = [
+            ("window", self.window),
+            ("mlp_ratio", self.mlp_ratio),
+            ("mix_depth", self.mix_depth),
+            ("out_channels", self.out_channels),
+            ("out_rows", self.out_rows),
+        ];
+        let lists = [
+            ("dims", &self.dims),
+            ("depths", &self.depths),
+            ("heads", &self.heads),
+            ("sr", &self.sr),
+        ];
+        if let Some((name, v)) = small.iter().find(|(_, v)| *v > MAX) {
+            return Err(format!("{name} = {v} is too large (at most {MAX})"));
+        }
+        for (name, l) in lists {
+            if let Some(v) = l.iter().find(|&&v| v > MAX) {
+                return Err(format!("{name} holds {v}, too large (at most {MAX})"));
+            }
+        }
+        if self.window == 0 {
+            return Err("window must be positive".into());
+        }
+        if self.mlp_ratio == 0 {
+            return Err("mlp_ratio must be positive".into());
+        }
+        if let Some(i) = self.sr.iter().position(|&s| s == 0) {
+            return Err(format!("stage {i}: sr must be positive"));
+        }
+        if self.input_height == 0 || self.input_width == 0 || self.input_height > 1 << 16 {
+            return Err(format!(
+                "input {}x{} must be positive (and at most 65536 high)",
+                self.input_height, self.input_width
+            ));
+        }
+        if self.input_width > 1 << 16 || self.patch > 1 << 16 {
+            return Err("input_width and patch must be at most 65536".into());
+        }
         let f = self.patch << (n - 1);
         if self.patch == 0
             || !self.input_height.is_multiple_of(f)
@@ -142,8 +187,11 @@ impl VprNetConfig {
                 return Err(format!("stage {i}: dims must be a multiple of heads"));
             }
             let (h, w) = self.stage_size(i);
-            let win = self.window.min(h).min(w).max(1);
-            if h % self.window.min(h) != 0 || w % self.window.min(w) != 0 || win == 0 {
+            if h == 0
+                || w == 0
+                || !h.is_multiple_of(self.window.min(h))
+                || !w.is_multiple_of(self.window.min(w))
+            {
                 return Err(format!(
                     "stage {i}: {h}x{w} tokens do not tile by window {}",
                     self.window
