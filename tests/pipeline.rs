@@ -244,7 +244,8 @@ impl flowloop::place_recognition::LoopCloser for FailingCloser {
         flowloop::place_recognition::PlaceError,
     > {
         self.calls += 1;
-        let out = self.inner.process_keyframe(kf, frame)?;
+        let out =
+            flowloop::place_recognition::LoopCloser::process_keyframe(&mut self.inner, kf, frame)?;
         if self.calls == self.fail_at {
             return Err(flowloop::place_recognition::PlaceError::Network(
                 "injected failure".into(),
@@ -267,7 +268,8 @@ impl flowloop::pipeline::GraphBackend for FailingBackend {
         poses: &mut [flowloop::geometry::Sim3],
         edges: &[flowloop::pipeline::GraphEdge],
     ) -> Result<flowloop::pipeline::GraphReport, String> {
-        self.try_optimize(poses, edges).map_err(|e| e.to_string())
+        flowloop::pipeline::GraphBackend::try_optimize(self, poses, edges)
+            .map_err(|e| e.to_string())
     }
     fn try_optimize(
         &mut self,
@@ -280,7 +282,7 @@ impl flowloop::pipeline::GraphBackend for FailingBackend {
                 std::io::Error::other("injected solver failure"),
             )));
         }
-        self.inner.try_optimize(poses, edges)
+        flowloop::pipeline::GraphBackend::try_optimize(&mut self.inner, poses, edges)
     }
 }
 

@@ -290,7 +290,7 @@ fn degenerate_synthetic_run_reports_in_the_users_terms() {
 #[test]
 fn g2o_with_indefinite_coupling_solves_like_its_diagonal_blocks() {
     let path = fixture("indefinite_coupling.g2o");
-    let (mut coupled, report) = read_g2o_with_report(&path).unwrap();
+    let (coupled, report) = read_g2o_with_report(&path).unwrap();
     assert_eq!(report.coupling_dropped, vec![20, 21]);
     let w = report.warning().unwrap();
     assert!(
@@ -303,7 +303,7 @@ fn g2o_with_indefinite_coupling_solves_like_its_diagonal_blocks() {
     let src = std::fs::read_to_string(&path).unwrap();
     assert_eq!(src.matches(" 50.0 ").count(), 6);
     std::fs::write(&blocks, src.replace(" 50.0 ", " 0.0 ")).unwrap();
-    let (mut diagonal, clean) = read_g2o_with_report(&blocks).unwrap();
+    let (diagonal, clean) = read_g2o_with_report(&blocks).unwrap();
     assert!(clean.coupling_dropped.is_empty() && clean.warning().is_none());
 
     for weighting in [Weighting::Isotropic, Weighting::FullInformation] {
@@ -323,7 +323,6 @@ fn g2o_with_indefinite_coupling_solves_like_its_diagonal_blocks() {
             sb.final_objective
         );
     }
-    let _ = (&mut coupled, &mut diagonal);
 
     // The command line solves it, warns once with file, line and count, and prints the same
     // objective as for the blocks alone.

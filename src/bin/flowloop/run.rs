@@ -1,6 +1,6 @@
 //! `flowloop run`: the streaming pipeline on a dataset.
 
-use anyhow::{Context, Result, bail};
+use anyhow::{Context, Result};
 use flowloop::eval;
 use flowloop::formats::PoseFormat;
 use flowloop::input::{FrameSource, ImageFolder, KittiSequence, TartanAirSequence};
@@ -207,7 +207,9 @@ fn open_source(a: &Args) -> Result<Box<dyn FrameSource>> {
             a.topic.as_deref(),
         )?),
         #[cfg(not(feature = "mcap"))]
-        SourceKind::Mcap => bail!("reading MCAP bags needs flowloop built with the `mcap` feature"),
+        SourceKind::Mcap => {
+            anyhow::bail!("reading MCAP bags needs flowloop built with the `mcap` feature")
+        }
         SourceKind::Synth => {
             let s = &a.synth;
             let config = SynthConfig {
@@ -284,7 +286,7 @@ pub fn run(a: Args) -> Result<()> {
             Some(handle)
         }
         #[cfg(not(feature = "mcap"))]
-        Some(_) => bail!("--mcap-out needs flowloop built with the `mcap` feature"),
+        Some(_) => anyhow::bail!("--mcap-out needs flowloop built with the `mcap` feature"),
         None => None,
     };
     let recording = match recording::Recording::open(&a)? {
