@@ -81,7 +81,7 @@ def png(w, h, gray):
     raw = b"".join(b"\x00" + bytes(gray[y * w:(y + 1) * w]) for y in range(h))
     chunk = lambda t, d: struct.pack(">I", len(d)) + t + d + struct.pack(">I", zlib.crc32(t + d))
     return b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", struct.pack(">IIBBBBB", w, h, 8, 0, 0, 0, 0)) + chunk(b"IDAT", zlib.compress(raw)) + chunk(b"IEND", b"")
-put("frame_image", "png", b"\x00" + png(8, 4, [x * 9 for x in range(32)]))
+put("frame_image", "png", b"\x00" + png(8, 4, [(x * 9) % 256 for x in range(32)]))
 put("frame_image", "pgm", b"\x02" + b"P5 4 2 255\n" + bytes(range(0, 160, 20)))
 cdr = lambda body: b"\x00\x01\x00\x00" + body
 hdr = struct.pack("<iI", 1, 2) + struct.pack("<I", 4) + b"cam\x00"

@@ -17,7 +17,8 @@ impl FrameImage {
     /// Decodes an image file; 16-bit and alpha images are converted to 8-bit gray or RGB.
     ///
     /// # Errors
-    /// [`InputError::Image`] naming the file if it is missing, corrupt or truncated.
+    /// [`InputError::Image`] naming the file if it is missing, corrupt, truncated or empty (zero
+    /// width or height).
     pub fn open(path: &Path) -> Result<Self> {
         let img = image::ImageReader::open(path)
             .map_err(|e| InputError::Image {
@@ -34,6 +35,12 @@ impl FrameImage {
                 path: path.to_path_buf(),
                 message: e.to_string(),
             })?;
+        if img.width() == 0 || img.height() == 0 {
+            return Err(InputError::Image {
+                path: path.to_path_buf(),
+                message: format!("image is empty ({}x{} pixels)", img.width(), img.height()),
+            });
+        }
         Ok(Self::from_dynamic(img))
     }
 
@@ -101,4 +108,36 @@ pub struct Frame {
     pub intrinsics: PinholeIntrinsics,
     /// Ground-truth `world_from_cam`, when the dataset provides it.
     pub world_from_cam: Option<Se3>,
+}
+
+#[cfg(test)]
+mod fuzz_regressions {
+    #![allow(clippy::unwrap_used)]
+    use super::*;
+
+    /// `fuzz/run.sh` (target `frame_image`): a PBM header with width 0 decoded to an empty image,
+    /// and the image folder blamed its calibration file ("image size must be positive").
+    #[test]
+    fn an_empty_image_is_an_error_naming_the_image() {
+        let dir = tempfile::tempdir().unwrap();
+        let frames = dir.path().join("frames");
+        std::fs::create_dir_all(&frames).unwrap();
+        let img = frames.join("000000.pgm");
+        let mut bytes = b"P4 ".to_vec();
+        bytes.extend(std::iter::repeat_n(b'0', 50));
+        bytes.extend_from_slice(b" 4 \x12 5");
+        std::fs::write(&img, &bytes).unwrap();
+        let e = FrameImage::open(&img).unwrap_err().to_string();
+        assert!(
+            e.contains("000000.pgm") && e.contains("empty (0x4 pixels)"),
+            "{e}"
+        );
+        let calib = dir.path().join("calib.txt");
+        std::fs::write(&calib, "100 100 32 24\n").unwrap();
+        let e = crate::input::ImageFolder::open(&frames, &calib, None)
+            .err()
+            .unwrap()
+            .to_string();
+        assert!(e.contains("000000.pgm") && e.contains("empty"), "{e}");
+    }
 }

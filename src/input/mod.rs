@@ -122,10 +122,19 @@ pub(crate) fn list_images(dir: &Path) -> Result<Vec<PathBuf>> {
 
 /// Reads the size of an image without decoding its pixels.
 pub(crate) fn image_size(path: &Path) -> Result<(u32, u32)> {
-    image::image_dimensions(path).map_err(|e| InputError::Image {
+    let (w, h) = image::image_dimensions(path).map_err(|e| InputError::Image {
         path: path.to_path_buf(),
         message: e.to_string(),
-    })
+    })?;
+    if w == 0 || h == 0 {
+        // The decoders accept an empty image (a PBM/PGM header with a zero size); no frame can
+        // use it, and the error must name the image rather than the calibration it clashes with.
+        return Err(InputError::Image {
+            path: path.to_path_buf(),
+            message: format!("image is empty ({w}x{h} pixels)"),
+        });
+    }
+    Ok((w, h))
 }
 
 /// Decodes an image and checks it against the sequence size.
