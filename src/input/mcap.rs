@@ -242,10 +242,11 @@ impl MessageStream {
         while let Some(event) = inner.next_event() {
             match event? {
                 LinearReadEvent::ReadRequest(_) => inner.notify_read(0),
-                LinearReadEvent::Record { opcode, data } => {
+                LinearReadEvent::Record { opcode, data } if parsed(opcode) => {
                     let record = mcap::parse_record(opcode, data)?;
                     self.handle(record, offset, &mut sink)?;
                 }
+                LinearReadEvent::Record { .. } => {}
             }
         }
         self.chunks += 1;
@@ -302,6 +303,8 @@ impl MessageStream {
                         self.done = true;
                         Ok(())
                     }
+                    // Records the reader does not use are skipped unparsed.
+                    other if !parsed(other) => Ok(()),
                     _ => {
                         let owned = mcap::parse_record(opcode, data).map(Record::into_owned);
                         let mut sink = Vec::new();
@@ -1629,10 +1632,40 @@ impl McapInfo {
     }
 }
 
+/// The record types [`McapSource`] reads: everything else (attachments, metadata, indexes,
+/// statistics) is skipped without parsing. This also keeps outside bytes away from
+/// `mcap::parse_record`'s attachment parser, which panics on a short attachment record
+/// (mcap 0.26, `read.rs:176`; found by the `mcap` fuzz target).
+fn parsed(opcode: u8) -> bool {
+    matches!(opcode, op::HEADER | op::SCHEMA | op::CHANNEL | op::MESSAGE)
+}
+
 #[cfg(test)]
 #[allow(clippy::unwrap_used)]
 mod tests {
     use super::*;
+
+    /// `fuzz/run.sh` (target `mcap`, minimised input kept here): the magic, then an attachment
+    /// record (opcode 0x09) of 41 bytes whose body is too short for its own CRC. mcap 0.26's
+    /// `parse_record` panics on it (`read.rs:176`); the source skips attachments unparsed.
+    #[test]
+    fn a_short_attachment_record_is_not_parsed() {
+        #[rustfmt::skip]
+        const BAG: [u8; 61] = [
+            0x89, 0x4d, 0x43, 0x41, 0x50, 0x30, 0x0d, 0x0a, 0x09, 0x29, 0x00, 0x00, 0x00, 0x00,
+            0x00, 0x00, 0x00, 0x04, 0x00, 0x00, 0x00, 0x30, 0x6f, 0x73, 0x1d, 0x00, 0x32, 0x00,
+            0xc5, 0x00, 0x4d, 0x00, 0x00, 0x05, 0x00, 0x00, 0x00, 0x00, 0x00, 0x00, 0x00, 0x00,
+            0x01, 0x00, 0x00, 0x00, 0x00, 0x00, 0x00, 0x00, 0x00, 0x00, 0x00, 0x00, 0x8f, 0xbe,
+            0x42, 0x20, 0x7c, 0x20, 0x78,
+        ];
+        let dir = tempfile::tempdir().unwrap_or_else(|e| panic!("{e}"));
+        let path = dir.path().join("attachment.mcap");
+        std::fs::write(&path, BAG).unwrap_or_else(|e| panic!("{e}"));
+        // No image topic: an error naming the file, no panic.
+        let e = McapSource::open(&path, None).err().map(|e| e.to_string());
+        let e = e.unwrap_or_default();
+        assert!(e.contains("attachment.mcap"), "{e}");
+    }
 
     #[test]
     fn topic_rules() {
