@@ -15,7 +15,7 @@
 #                   "address" for ASan)
 #   FUZZ_RSS_MB     libFuzzer's memory limit (default 2048)
 # A crash stops that target's run (libFuzzer's default) and is reported; reproduce it with
-# `cargo +nightly fuzz run TARGET artifacts/TARGET/crash-...`, minimise it with `cargo +nightly
+# `cargo +nightly fuzz run -s none --features mcap,learned TARGET artifacts/TARGET/crash-...`, minimise it with `cargo +nightly
 # fuzz tmin TARGET FILE`, and keep it as a unit test of the reader.
 set -euo pipefail
 cd "$(dirname "$0")"
@@ -105,15 +105,17 @@ done
 
 # --- build once, run each target ---------------------------------------------------------------
 "${fuzz[@]}" build -s "$sanitizer" --features "$features" >&2
+bin="target/$(rustc +nightly -vV | sed -n 's/^host: //p')/release"
 printf '%-20s %12s %8s %8s %8s %6s\n' target executions exec/s cov ft crashes
 for t in "${targets[@]}"; do
   [ -n "$t" ] || continue
   mkdir -p "corpus/$t" "artifacts/$t"
   before=$(find "artifacts/$t" -type f | wc -l)
   log="artifacts/$t.log"
-  "${fuzz[@]}" run -s "$sanitizer" --features "$features" "$t" "corpus/$t" -- \
-    -max_total_time="$secs" -rss_limit_mb="$rss" -timeout=10 -print_final_stats=1 \
-    >"$log" 2>&1 || true
+  # The binary built above, run directly: `cargo fuzz run` would rebuild after any source
+  # change and, after a crash, build a debug copy to print the input.
+  "$bin/$t" -artifact_prefix="artifacts/$t/" -max_total_time="$secs" -rss_limit_mb="$rss" \
+    -timeout=10 -print_final_stats=1 "corpus/$t" >"$log" 2>&1 || true
   after=$(find "artifacts/$t" -type f | wc -l)
   execs=$(sed -n 's/^stat::number_of_executed_units: *//p' "$log" | tail -n 1)
   rate=$(sed -n 's/^stat::average_exec_per_sec: *//p' "$log" | tail -n 1)
