@@ -32,7 +32,7 @@ use flowloop::pipeline::{
     FrameOutput, GraphBackend, GraphEdge, GraphReport, Observer, Slam, SlamBuilder, SlamConfig,
 };
 use flowloop::place_recognition::{KeyframeInfo, LoopCloser, LoopClosure, PlaceError};
-use flowloop::viz::{RerunObserver, RerunOptions, RerunSink, paths};
+use flowloop::viz::{RerunObserver, RerunOptions, RerunSink, RunContents, paths, review_layout};
 use serde_json::Value;
 use std::path::Path;
 use std::process::Command;
@@ -91,6 +91,72 @@ fn readme_paths() -> Vec<String> {
         .collect();
     assert!(paths.len() >= 20, "README table has {} paths", paths.len());
     paths
+}
+
+/// Checks that every view of the recording's blueprint selects entities, and that every entity
+/// path its contents name is in the recording (the blueprint has panels only for data the run
+/// has). Returns the view names in blueprint order.
+fn assert_views_have_data(s: &Value) -> Vec<String> {
+    let entities = s["entities"].as_object().unwrap();
+    let views = s["views"].as_array().unwrap();
+    assert!(!views.is_empty(), "no views in the blueprint");
+    let mut names = Vec::new();
+    for v in views {
+        let name = v["name"].as_str().unwrap().to_string();
+        let selected = v["entities"].as_array().unwrap();
+        assert!(!selected.is_empty(), "view {name:?} shows no data: {v}");
+        for q in v["queries"].as_array().unwrap() {
+            let q = q.as_str().unwrap();
+            let path = q
+                .strip_prefix("+ /")
+                .unwrap_or_else(|| panic!("query {q:?}"));
+            assert!(
+                entities.contains_key(path),
+                "view {name:?} names {path}, which the recording lacks"
+            );
+        }
+        names.push(name);
+    }
+    names
+}
+
+/// `flowloop run synth` (30 frames, 160 x 120, images every frame) with `backend`: its
+/// recording's summary.
+fn synth_recording(backend: &str, entities: &[&str]) -> Value {
+    let dir = tempdir();
+    let rrd = dir.path().join(format!("{backend}.rrd"));
+    let out = Command::new(env!("CARGO_BIN_EXE_flowloop"))
+        .args([
+            "run", "synth", "--frames", "30", "--width", "160", "--height", "120",
+        ])
+        .args(["--odometry", backend, "--rrd-images-every", "1", "--rrd"])
+        .arg(&rrd)
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "flowloop run --odometry {backend} failed: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    summary(&rrd, entities)
+}
+
+/// The view names `review_layout` gives a short synthetic run with ground truth, the raw
+/// closer's descriptors, no loop and images.
+fn expected_views(dense_flow: bool) -> Vec<String> {
+    let contents = RunContents {
+        ground_truth: true,
+        dense_flow,
+        descriptors: true,
+        loop_closer: true,
+        loops: false,
+        images: true,
+    };
+    review_layout(&contents, None)
+        .views()
+        .iter()
+        .map(|v| v.name.to_string())
+        .collect()
 }
 
 fn rows<'a>(s: &'a Value, entity: &str) -> &'a [Value] {
@@ -327,8 +393,12 @@ impl Observer for Capture {
 fn kitti_recording_holds_every_readme_entity_with_the_pipelines_values() {
     let dir = tempdir();
     let rrd = dir.path().join("kitti.rrd");
-    let (observer, handle) =
-        RerunObserver::new(RerunSink::File(rrd.clone()), RerunOptions::default()).unwrap();
+    // Images (and so tracks) every frame, so that each estimate's tracks can be checked.
+    let opts = RerunOptions {
+        images_every: 1,
+        ..RerunOptions::default()
+    };
+    let (observer, handle) = RerunObserver::new(RerunSink::File(rrd.clone()), opts).unwrap();
     let descriptors = Descriptors::default();
     let capture = Capture::default();
     let config = SlamConfig {
@@ -388,6 +458,10 @@ fn kitti_recording_holds_every_readme_entity_with_the_pipelines_values() {
             .unwrap()
             .contains(&Value::from(paths::WORLD))
     );
+
+    // Every view of the blueprint shows data of this run, and the run has every view.
+    let views = assert_views_have_data(&s);
+    assert_eq!(views.len(), 13, "{views:?}");
 
     // Every entity path of the README is in the recording.
     let entities = s["entities"].as_object().unwrap();
@@ -543,12 +617,13 @@ fn flowloop_run_writes_a_verified_recording() {
     let s = summary(&rrd, &[paths::CAMERA]);
     assert_eq!(s["blueprints"], 1);
     assert_eq!(rows(&s, paths::CAMERA).len(), 6);
-    // Without a loop closer or dense flow, everything else of the README is there.
+    // Without a loop in 6 frames or dense flow, everything else of the README is there
+    // (the raw closer's thumbnails give the similarity matrix).
     let entities = s["entities"].as_object().unwrap();
     let conditional = [
         paths::FLOW,
         paths::LOOPS,
-        paths::SIMILARITY,
+        paths::MAP_LOOPS,
         paths::EVENTS,
         paths::LOOP_SCORE,
     ];
@@ -561,45 +636,117 @@ fn flowloop_run_writes_a_verified_recording() {
     }
 }
 
-/// A Rerun server saving what it receives (`rerun --port P --save FILE`), stopped with SIGTERM
-/// on drop so that it finishes the file.
+/// Processes whose command line contains `needle` (from `/proc`).
+fn processes_with(needle: &str) -> Vec<(u32, String)> {
+    let mut found = Vec::new();
+    for entry in std::fs::read_dir("/proc").unwrap().flatten() {
+        let Ok(pid) = entry.file_name().to_string_lossy().parse::<u32>() else {
+            continue;
+        };
+        let Ok(cmd) = std::fs::read(entry.path().join("cmdline")) else {
+            continue;
+        };
+        let cmd = String::from_utf8_lossy(&cmd).replace('\0', " ");
+        if cmd.contains(needle) {
+            found.push((pid, cmd));
+        }
+    }
+    found
+}
+
+/// A Rerun server saving what it receives (`python -m rerun --port P --save FILE`), in a
+/// process group of its own: the Python wrapper starts the viewer binary, which survives a
+/// TERM to the wrapper alone. Stopping (or dropping) it sends TERM to the whole group, so that
+/// the binary finishes the file, and KILL to what is left after 20 s.
 struct SavingServer {
     child: std::process::Child,
+    stopped: bool,
 }
 
 impl SavingServer {
     fn start(port: u16, rrd: &Path, log: &Path) -> Self {
+        use std::os::unix::process::CommandExt;
         let child = Command::new(python())
             .args(["-m", "rerun", "--port", &port.to_string(), "--save"])
             .arg(rrd)
+            .process_group(0)
             .stdout(std::fs::File::create(log).unwrap())
             .stderr(std::fs::File::create(log.with_extension("err")).unwrap())
             .spawn()
             .expect("start `python3 -m rerun` (pip install \"rerun-sdk[datafusion]==0.36.3\")");
+        let mut server = Self {
+            child,
+            stopped: false,
+        };
         // Wait until it listens.
         let deadline = std::time::Instant::now() + std::time::Duration::from_secs(60);
         while std::net::TcpStream::connect(("127.0.0.1", port)).is_err() {
-            assert!(
-                std::time::Instant::now() < deadline,
-                "rerun server did not listen on {port}: {}",
-                std::fs::read_to_string(log.with_extension("err")).unwrap_or_default()
-            );
+            if std::time::Instant::now() > deadline {
+                server.stop_group();
+                panic!(
+                    "rerun server did not listen on {port}: {}",
+                    std::fs::read_to_string(log.with_extension("err")).unwrap_or_default()
+                );
+            }
             std::thread::sleep(std::time::Duration::from_millis(100));
         }
-        Self { child }
+        server
     }
 
-    fn stop(mut self) {
-        let pid = self.child.id().to_string();
-        let _ = Command::new("kill").args(["-TERM", &pid]).status();
+    /// Processes of the server's group still running (`/proc/PID/stat` field 5).
+    fn group_members(&self) -> Vec<u32> {
+        let pgid = self.child.id();
+        let mut members = Vec::new();
+        for entry in std::fs::read_dir("/proc").unwrap().flatten() {
+            let Ok(pid) = entry.file_name().to_string_lossy().parse::<u32>() else {
+                continue;
+            };
+            let Ok(stat) = std::fs::read_to_string(entry.path().join("stat")) else {
+                continue;
+            };
+            // After the command in parentheses: state, ppid, pgrp.
+            let Some(rest) = stat.rsplit_once(") ").map(|(_, r)| r) else {
+                continue;
+            };
+            let fields: Vec<&str> = rest.split_whitespace().collect();
+            if fields.first() != Some(&"Z") && fields.get(2) == Some(&pgid.to_string().as_str()) {
+                members.push(pid);
+            }
+        }
+        members
+    }
+
+    fn stop_group(&mut self) {
+        if self.stopped {
+            return;
+        }
+        self.stopped = true;
+        let group = format!("-{}", self.child.id());
+        let _ = Command::new("kill").args(["-TERM", "--", &group]).status();
         let deadline = std::time::Instant::now() + std::time::Duration::from_secs(20);
-        while self.child.try_wait().unwrap().is_none() {
+        loop {
+            let _ = self.child.try_wait();
+            if self.group_members().is_empty() {
+                break;
+            }
             if std::time::Instant::now() > deadline {
-                let _ = self.child.kill();
+                let _ = Command::new("kill").args(["-KILL", "--", &group]).status();
+                let _ = self.child.wait();
                 break;
             }
             std::thread::sleep(std::time::Duration::from_millis(100));
         }
+        let _ = self.child.try_wait();
+    }
+
+    fn stop(mut self) {
+        self.stop_group();
+    }
+}
+
+impl Drop for SavingServer {
+    fn drop(&mut self) {
+        self.stop_group();
     }
 }
 
@@ -623,6 +770,9 @@ fn flowloop_run_streams_to_a_viewer_with_connect() {
     // flowloop returns once the server has the data; give it a moment to write it.
     std::thread::sleep(std::time::Duration::from_secs(1));
     server.stop();
+    // Neither the wrapper nor the viewer binary it started outlives the test.
+    let left = processes_with(&rrd.display().to_string());
+    assert!(left.is_empty(), "rerun server processes left: {left:?}");
     assert!(
         out.status.success(),
         "flowloop run --connect failed: {}",
@@ -632,6 +782,27 @@ fn flowloop_run_streams_to_a_viewer_with_connect() {
     assert_eq!(s["recordings"], serde_json::json!(["flowloop"]));
     assert_eq!(s["blueprints"], 1);
     assert_eq!(rows(&s, paths::CAMERA).len(), 3);
+}
+
+#[test]
+fn blueprint_views_have_data_with_the_geometric_backend() {
+    let s = synth_recording("geometric", &[paths::CAMERA]);
+    assert_eq!(s["blueprints"], 1);
+    let views = assert_views_have_data(&s);
+    assert_eq!(views, expected_views(false));
+    assert!(!views.iter().any(|v| v == "dense flow"), "{views:?}");
+    assert!(!s["entities"].as_object().unwrap().contains_key(paths::FLOW));
+    assert_eq!(rows(&s, paths::CAMERA).len(), 30);
+}
+
+#[test]
+fn blueprint_views_have_data_with_the_learned_backend() {
+    let s = synth_recording("learned", &[paths::CAMERA, paths::FLOW]);
+    assert_eq!(s["blueprints"], 1);
+    let views = assert_views_have_data(&s);
+    assert_eq!(views, expected_views(true));
+    // Dense flow on every frame with an estimate (all but the first), images every frame.
+    assert_eq!(rows(&s, paths::FLOW).len(), 29);
 }
 
 #[test]

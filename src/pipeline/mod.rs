@@ -109,6 +109,8 @@ pub struct FrameOutput {
     pub timestamp: f64,
     /// Current best `world_from_cam` of this frame.
     pub world_from_cam: Se3,
+    /// `world_from_cam` of this frame from odometry alone (no loop correction).
+    pub odometry_world_from_cam: Se3,
     /// Ground truth, when the frame carried it.
     pub ground_truth: Option<Se3>,
     /// True if the frame became a keyframe.
@@ -325,6 +327,11 @@ impl Slam {
         &self.loops
     }
 
+    /// True if the pipeline has a loop closer.
+    pub fn has_loop_closer(&self) -> bool {
+        self.loop_closer.is_some()
+    }
+
     /// The loop closer's place descriptor of keyframe `id` (0-based keyframe number), if there is
     /// a loop closer and it exposes descriptors ([`LoopCloser::descriptor`]).
     pub fn keyframe_descriptor(&self, id: usize) -> Option<&[f32]> {
@@ -478,6 +485,7 @@ impl Slam {
                 .frames
                 .last()
                 .map_or(odom_pose, |f| self.world_from_cam(f)),
+            odometry_world_from_cam: odom_pose,
             ground_truth: frame.world_from_cam,
             is_keyframe: make_keyframe,
             loop_closures,

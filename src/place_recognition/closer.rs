@@ -241,4 +241,9 @@ impl LoopCloser for DescriptorLoopCloser {
         loops.sort_by_key(|l| (l.matched, l.query));
         Ok(loops)
     }
+
+    /// The stored (unit) retrieval descriptor: the normalised thumbnail for the raw closer.
+    fn descriptor(&self, id: usize) -> Option<&[f32]> {
+        self.database.descriptor(id)
+    }
 }

@@ -9,34 +9,42 @@
 //! list back from a recording). World coordinates are the pipeline's `world` frame; cameras are
 //! RDF (x right, y down, z forward), the crate's camera convention.
 //!
-//! - Each frame: the camera pose (`world/camera`, `Transform3D` world_from_cam), its intrinsics
-//!   and image (`world/camera/image`, `Pinhole` + JPEG-encoded image, downscaled so that its
-//!   longer side is at most [`RerunOptions::max_image_side`]), the odometry's evidence (sparse
-//!   tracks coloured with the Middlebury flow wheel, or the dense flow field colour-coded), and
-//!   scalars: the Sim(3)-aligned RMS ATE so far ([`RunningSim3Ate`]), milliseconds per stage,
-//!   keyframe and loop counts, inliers and parallax.
-//! - Each keyframe: the estimated and ground-truth trajectories (`LineStrips3D`), the keyframe
-//!   positions (`Points3D`) and, when the loop closer exposes descriptors, a new row of the
-//!   keyframe similarity matrix (logged as a `Tensor` every
-//!   [`RerunOptions::similarity_every`] keyframes).
-//! - Each accepted loop and each graph optimisation: loop lines between matched keyframes, a
-//!   text event, the loop's retrieval score, and the trajectories and keyframes re-logged at
-//!   their corrected poses.
-//! - At the end: the final trajectories (including the odometry-only one), the final keyframe
-//!   graph's loops (edges the robust solver rejected in red) and the similarity matrix.
+//! - Each frame: the camera pose (`world/camera`, `Transform3D` world_from_cam), its position on
+//!   the top-down map (`map/camera`) and scalars: the Sim(3)-aligned RMS ATE so far
+//!   ([`RunningSim3Ate`]), milliseconds per stage, keyframe and loop counts, inliers and
+//!   parallax. Scalars are buffered and sent as columns ([`rerun::RecordingStream::send_columns`])
+//!   every [`RerunOptions::scalar_batch`] frames and at the end.
+//! - Every [`RerunOptions::images_every`] frames: the image (`world/camera/image`, `Pinhole` +
+//!   JPEG-encoded image, downscaled so that its longer side is at most
+//!   [`RerunOptions::max_image_side`]) and the odometry's evidence on it (sparse tracks coloured
+//!   with the Middlebury flow wheel, and the dense flow field colour-coded when the backend has
+//!   one).
+//! - Every [`RerunOptions::trajectory_every`] keyframes, after each graph optimisation and at the
+//!   end: the estimated, ground-truth and odometry-only trajectories in 3-D (`world/trajectory/*`)
+//!   and on the map (`map/*`), and the keyframe positions.
+//! - Each keyframe with a descriptor adds a row to the keyframe similarity matrix (logged as a
+//!   `Tensor` every [`RerunOptions::similarity_every`] keyframes, after each loop and at the end).
+//! - Each accepted loop and each graph optimisation: loop edges from the query's odometry-only
+//!   position to the matched keyframe (green accepted, red rejected by the robust solver), a text
+//!   event and the loop's retrieval score.
 //!
-//! A blueprint ([`blueprint()`]: 3-D view, camera image, flow, similarity matrix and plots) is
-//! sent with the recording and activated.
+//! The blueprint ([`review_layout`]) depends on what the run has ([`RunContents`]). It is sent
+//! once, as the active and default blueprint: at the end of the run for a file sink (framing the
+//! map and the 3-D view on the whole route), at the first odometry estimate when streaming.
 //!
 //! The recording is written by Rerun's background threads; call [`RerunHandle::finish`] after
 //! [`crate::pipeline::Slam::finish`] to flush it and learn of any logging error.
 
 mod ate;
+mod blueprint;
 mod color;
 mod convert;
 mod observer;
 
 pub use ate::RunningSim3Ate;
+pub use blueprint::{
+    Layout, RunContents, SceneBounds, ViewClass, ViewSpec, review_layout, send_blueprint,
+};
 pub use color::{FlowColorWheel, WHEEL_SIZE};
 pub use convert::{pinhole, pixel_to_rerun, positions, quat, vec3};
 pub use observer::{RerunHandle, RerunObserver};
@@ -115,6 +123,14 @@ pub struct RerunOptions {
     pub max_image_side: u32,
     /// JPEG quality (1-100) of logged images; `None` logs raw pixels (large files).
     pub jpeg_quality: Option<u8>,
+    /// Log the image, its tracks and the dense flow every this many frames (the first frame
+    /// always); 0 logs no images.
+    pub images_every: usize,
+    /// Re-log the trajectories and keyframes every this many keyframes (and after each graph
+    /// optimisation and at the end).
+    pub trajectory_every: usize,
+    /// Scalars are sent as columns every this many frames (and at the end).
+    pub scalar_batch: usize,
     /// Log the similarity matrix every this many keyframes with descriptors (and after each
     /// loop and at the end).
     pub similarity_every: usize,
@@ -129,10 +145,13 @@ impl Default for RerunOptions {
         Self {
             application_id: "flowloop".into(),
             recording_name: None,
-            max_image_side: 640,
-            jpeg_quality: Some(85),
+            max_image_side: 320,
+            jpeg_quality: Some(75),
+            images_every: 2,
+            trajectory_every: 5,
+            scalar_batch: 50,
             similarity_every: 10,
-            max_similarity_side: 512,
+            max_similarity_side: 256,
             flush_timeout_s: 10.0,
         }
     }
@@ -184,9 +203,24 @@ pub mod paths {
     pub const PARALLAX: &str = "plots/odometry/parallax_px";
     /// Retrieval score of each accepted loop: `Scalars`.
     pub const LOOP_SCORE: &str = "plots/place/loop_score";
+    /// Root of the top-down map (the origin of the map view; nothing is logged here): the
+    /// ground plane of the first camera, metres, `x` its right and `y` its backward direction
+    /// (so that its forward direction is up on the screen).
+    pub const MAP: &str = "map";
+    /// Current best trajectory on the map: `LineStrips2D`.
+    pub const MAP_ESTIMATED: &str = "map/estimated";
+    /// Ground truth on the map: `LineStrips2D`.
+    pub const MAP_GROUND_TRUTH: &str = "map/ground_truth";
+    /// Odometry-only trajectory on the map: `LineStrips2D`.
+    pub const MAP_ODOMETRY: &str = "map/odometry";
+    /// Current camera position on the map: `Points2D`.
+    pub const MAP_CAMERA: &str = "map/camera";
+    /// Loop edges on the map: `LineStrips2D` from the query's odometry-only position to the
+    /// matched keyframe's current position.
+    pub const MAP_LOOPS: &str = "map/loops";
 
-    /// Every path above.
-    pub const ALL: [&str; 22] = [
+    /// Every path above that is logged (all but [`MAP`]).
+    pub const ALL: [&str; 27] = [
         WORLD,
         CAMERA,
         IMAGE,
@@ -209,47 +243,12 @@ pub mod paths {
         INLIERS,
         PARALLAX,
         LOOP_SCORE,
+        MAP_ESTIMATED,
+        MAP_GROUND_TRUTH,
+        MAP_ODOMETRY,
+        MAP_CAMERA,
+        MAP_LOOPS,
     ];
-}
-
-/// The viewer layout sent with every recording: the 3-D world on the left; on the right the
-/// camera image with tracks, the flow, the ATE / similarity / loop-score row and the timing,
-/// count and odometry plots with the event log.
-pub fn blueprint() -> rerun::blueprint::Blueprint {
-    use rerun::blueprint::{
-        Blueprint, Horizontal, Spatial2DView, Spatial3DView, TensorView, TextLogView,
-        TimeSeriesView, Vertical,
-    };
-    let world = Spatial3DView::new("world")
-        .with_origin(paths::WORLD)
-        .with_contents(["+ $origin/**", "- /world/camera/image/flow/**"]);
-    let camera = Spatial2DView::new("camera")
-        .with_origin(paths::IMAGE)
-        .with_contents(["+ $origin", "+ $origin/tracks/**"]);
-    let flow = Spatial2DView::new("flow")
-        .with_origin(paths::IMAGE)
-        .with_contents(["+ $origin/flow/**", "+ $origin/tracks/**"]);
-    let ate = TimeSeriesView::new("ATE so far (Sim3), m").with_origin("plots/error");
-    let similarity = TensorView::new("keyframe similarity").with_origin(paths::SIMILARITY);
-    let loop_score = TimeSeriesView::new("loop scores").with_origin("plots/place");
-    let timing = TimeSeriesView::new("ms per stage").with_origin("plots/timing");
-    let counts = TimeSeriesView::new("keyframes, loops").with_origin("plots/count");
-    let odometry = TimeSeriesView::new("odometry").with_origin("plots/odometry");
-    let events = TextLogView::new("events").with_origin(paths::EVENTS);
-    Blueprint::new(
-        Horizontal::new([
-            world.into(),
-            Vertical::new([
-                Horizontal::new([camera.into(), flow.into()]).into(),
-                Horizontal::new([ate.into(), similarity.into(), loop_score.into()]).into(),
-                Horizontal::new([timing.into(), counts.into(), odometry.into(), events.into()])
-                    .into(),
-            ])
-            .with_row_shares([2.0, 1.0, 1.0])
-            .into(),
-        ])
-        .with_column_shares([1.0, 1.2]),
-    )
 }
 
 #[cfg(test)]
@@ -275,16 +274,5 @@ mod tests {
         let mut known: Vec<String> = paths::ALL.iter().map(|s| s.to_string()).collect();
         known.sort();
         assert_eq!(listed, known);
-    }
-
-    #[test]
-    fn blueprint_serialises() {
-        // Building the blueprint's log messages must not fail (view and container ids, shares).
-        let rec = rerun::RecordingStreamBuilder::new("flowloop_test")
-            .buffered()
-            .expect("buffered stream");
-        blueprint()
-            .send(&rec, rerun::blueprint::BlueprintActivation::default())
-            .expect("blueprint");
     }
 }

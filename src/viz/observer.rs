@@ -1,9 +1,10 @@
 //! [`RerunObserver`]: the pipeline [`Observer`] that writes a Rerun recording.
 
+use super::blueprint::{RunContents, SceneBounds, review_layout, send_blueprint};
 use super::color::FlowColorWheel;
 use super::convert::{pinhole, vec3};
-use super::{RerunOptions, RerunSink, RunningSim3Ate, VizError, blueprint, paths};
-use crate::geometry::{PinholeIntrinsics, Sim3, Trajectory, Vec3};
+use super::{RerunOptions, RerunSink, RunningSim3Ate, VizError, paths};
+use crate::geometry::{PinholeIntrinsics, Se3, Sim3, Trajectory, Vec3};
 use crate::input::{Frame, FrameImage};
 use crate::odometry::OdometryEstimate;
 use crate::pipeline::{FrameOutput, GraphEdge, Observer, Slam, SlamResult};
@@ -15,13 +16,68 @@ use std::time::Duration;
 /// The first logging error, shared between the observer and its handle.
 type ErrorSlot = Arc<Mutex<Option<VizError>>>;
 
-const ESTIMATED_COLOR: [u8; 3] = [40, 120, 255];
-const GROUND_TRUTH_COLOR: [u8; 3] = [160, 160, 160];
-const ODOMETRY_COLOR: [u8; 3] = [255, 190, 0];
-const KEYFRAME_COLOR: [u8; 3] = [255, 120, 0];
+/// Estimated (loop-corrected) trajectory: blue.
+const ESTIMATED_COLOR: [u8; 3] = [50, 130, 255];
+/// Ground truth: light gray.
+const GROUND_TRUTH_COLOR: [u8; 3] = [210, 210, 210];
+/// Odometry only: magenta.
+const ODOMETRY_COLOR: [u8; 3] = [235, 70, 200];
+/// Keyframes: pale blue, tiny (samples of the estimated trajectory).
+const KEYFRAME_COLOR: [u8; 3] = [150, 195, 255];
+/// Current camera on the map: white.
+const CAMERA_COLOR: [u8; 3] = [255, 255, 255];
+/// Accepted loop edge: green.
 const LOOP_COLOR: [u8; 3] = [0, 220, 90];
-const REJECTED_COLOR: [u8; 3] = [230, 30, 30];
+/// Loop edge rejected by the robust solver: red.
+const REJECTED_COLOR: [u8; 3] = [240, 40, 40];
 const OUTLIER_COLOR: [u8; 3] = [128, 128, 128];
+/// Series of the `ms per stage` plot: names and colours.
+const TIMING_SERIES: [(&str, &str, [u8; 3]); 4] = [
+    (paths::ODOMETRY_MS, "odometry", [80, 160, 255]),
+    (paths::PLACE_MS, "place recognition", [255, 170, 40]),
+    (paths::GRAPH_MS, "pose graph", [0, 210, 120]),
+    (paths::TOTAL_MS, "total", [230, 230, 230]),
+];
+
+/// The top-down map: the ground plane of the first camera.
+#[derive(Clone, Copy, Debug)]
+struct MapBasis {
+    right: Vec3,
+    forward: Vec3,
+    up: Vec3,
+}
+
+impl MapBasis {
+    /// From the first camera's pose: up is its `-y` axis, forward its `z` axis made horizontal.
+    fn from_pose(p: &Se3) -> Self {
+        let up = -(p.rotation * Vec3::y());
+        let z = p.rotation * Vec3::z();
+        let horizontal = z - up * z.dot(&up);
+        let forward = if horizontal.norm() > 1e-9 {
+            horizontal.normalize()
+        } else {
+            p.rotation * Vec3::x()
+        };
+        Self {
+            right: forward.cross(&up),
+            forward,
+            up,
+        }
+    }
+
+    /// Map coordinates of a world point: right, and backward (so forward is up on screen).
+    fn project(&self, p: &Vec3) -> [f32; 2] {
+        [p.dot(&self.right) as f32, -p.dot(&self.forward) as f32]
+    }
+}
+
+/// Scalars of one entity waiting to be sent as columns.
+#[derive(Default)]
+struct Series {
+    frames: Vec<i64>,
+    times: Vec<f64>,
+    values: Vec<f64>,
+}
 
 fn color(c: [u8; 3]) -> rerun::Color {
     rerun::Color::from_rgb(c[0], c[1], c[2])
@@ -75,10 +131,16 @@ pub struct RerunObserver {
     rec: rerun::RecordingStream,
     opts: RerunOptions,
     error: ErrorSlot,
+    streaming: bool,
     wheel: FlowColorWheel,
     logged_pinhole: Option<PinholeIntrinsics>,
+    /// Frame index of every frame so far (increasing).
+    frame_indices: Vec<usize>,
     /// Ground-truth position of every frame so far (`None` where the frame had none).
     ground_truth: Vec<Option<Vec3>>,
+    /// Odometry-only position of every frame so far.
+    odometry: Vec<Vec3>,
+    map: Option<MapBasis>,
     ate: RunningSim3Ate,
     /// Unit descriptors of the keyframes that have one, in keyframe order.
     descriptors: Vec<Vec<f32>>,
@@ -86,12 +148,19 @@ pub struct RerunObserver {
     /// entries).
     similarity: Vec<Vec<f32>>,
     descriptors_since_log: usize,
+    keyframes_since_trajectory: usize,
     graph_changed: bool,
     last_time: Option<(usize, f64)>,
+    /// Scalars not sent yet, per entity.
+    scalars: Vec<(&'static str, Series)>,
+    frames_since_scalars: usize,
+    contents: RunContents,
+    blueprint_sent: bool,
 }
 
 impl RerunObserver {
-    /// Opens a recording at `sink` with the [`blueprint()`] and logs the static world frame.
+    /// Opens a recording at `sink` and logs the static world frame; the blueprint follows once
+    /// the run's contents are known (see the [module docs](super)).
     ///
     /// # Errors
     /// [`VizError::Open`] if the file cannot be created or the URL is not a Rerun proxy URL;
@@ -103,7 +172,7 @@ impl RerunObserver {
                 message: e.to_string(),
             }
         })?;
-        let mut builder = rerun::RecordingStreamBuilder::new(app_id).with_blueprint(blueprint());
+        let mut builder = rerun::RecordingStreamBuilder::new(app_id);
         if let Some(name) = &opts.recording_name {
             builder = builder.recording_name(name.clone());
         }
@@ -120,7 +189,8 @@ impl RerunObserver {
     }
 
     /// An observer logging to an existing stream (a memory sink, a stream shared with other
-    /// logging). `target` names the sink in errors; `streaming` selects the timed flush.
+    /// logging). `target` names the sink in errors; `streaming` selects the timed flush and
+    /// sending the blueprint at the first odometry estimate instead of at the end.
     pub fn with_stream(
         rec: rerun::RecordingStream,
         target: String,
@@ -139,21 +209,40 @@ impl RerunObserver {
             rec,
             opts,
             error,
+            streaming,
             wheel: FlowColorWheel::new(),
             logged_pinhole: None,
+            frame_indices: Vec::new(),
             ground_truth: Vec::new(),
+            odometry: Vec::new(),
+            map: None,
             ate: RunningSim3Ate::new(),
             descriptors: Vec::new(),
             similarity: Vec::new(),
             descriptors_since_log: 0,
+            keyframes_since_trajectory: usize::MAX,
             graph_changed: false,
             last_time: None,
+            scalars: Vec::new(),
+            frames_since_scalars: 0,
+            contents: RunContents::default(),
+            blueprint_sent: false,
         };
         if let Err(e) = this.rec.log_static(
             paths::WORLD,
             &rerun::ViewCoordinates::new(rerun::components::ViewCoordinates::RDF),
         ) {
             this.fail(paths::WORLD, e.to_string());
+        }
+        for (entity, name, c) in TIMING_SERIES {
+            if let Err(e) = this.rec.log_static(
+                entity,
+                &rerun::SeriesLines::new()
+                    .with_names([name])
+                    .with_colors([color(c)]),
+            ) {
+                this.fail(entity, e.to_string());
+            }
         }
         (this, handle)
     }
@@ -176,8 +265,51 @@ impl RerunObserver {
         }
     }
 
-    fn scalar(&self, entity: &str, value: f64) {
-        self.log(entity, &rerun::Scalars::single(value));
+    /// Buffers a scalar at the current frame (sent by [`Self::flush_scalars`]).
+    fn scalar(&mut self, entity: &'static str, value: f64) {
+        let Some((index, time)) = self.last_time else {
+            return;
+        };
+        let at = match self.scalars.iter().position(|(e, _)| *e == entity) {
+            Some(i) => i,
+            None => {
+                self.scalars.push((entity, Series::default()));
+                self.scalars.len() - 1
+            }
+        };
+        let s = &mut self.scalars[at].1;
+        s.frames.push(index as i64);
+        s.times.push(time);
+        s.values.push(value);
+    }
+
+    /// Sends the buffered scalars, one chunk of columns per entity.
+    fn flush_scalars(&mut self) {
+        let pending = std::mem::take(&mut self.scalars);
+        for (entity, s) in pending {
+            if s.values.is_empty() {
+                continue;
+            }
+            let columns = match rerun::Scalars::new(s.values).columns_of_unit_batches() {
+                Ok(c) => c,
+                Err(e) => {
+                    self.fail(entity, e.to_string());
+                    continue;
+                }
+            };
+            let sent = self.rec.send_columns(
+                entity,
+                [
+                    rerun::TimeColumn::new_sequence("frame", s.frames),
+                    rerun::TimeColumn::new_duration_secs("time", s.times),
+                ],
+                columns,
+            );
+            if let Err(e) = sent {
+                self.fail(entity, e.to_string());
+            }
+        }
+        self.frames_since_scalars = 0;
     }
 
     fn set_time(&self, index: usize, timestamp: f64) {
@@ -343,25 +475,64 @@ impl RerunObserver {
         }
     }
 
-    fn log_trajectory(&self, entity: &str, t: &Trajectory, c: [u8; 3]) {
+    fn project(&self, pts: &[Vec3]) -> Vec<[f32; 2]> {
+        match &self.map {
+            Some(m) => pts.iter().map(|p| m.project(p)).collect(),
+            None => Vec::new(),
+        }
+    }
+
+    /// A trajectory in 3-D and on the map, labelled.
+    fn log_track(&self, world: &str, map: &str, pts: &[Vec3], c: [u8; 3], label: &str) {
+        if pts.len() < 2 {
+            return;
+        }
+        let line: Vec<glam::Vec3> = pts.iter().map(vec3).collect();
         self.log(
-            entity,
-            &rerun::LineStrips3D::from(t)
+            world,
+            &rerun::LineStrips3D::new([line])
                 .with_colors([color(c)])
                 .with_radii([rerun::Radius::new_ui_points(1.5)]),
         );
+        self.log(
+            map,
+            &rerun::LineStrips2D::new([self.project(pts)])
+                .with_colors([color(c)])
+                .with_radii([rerun::Radius::new_ui_points(1.5)])
+                .with_labels([label])
+                .with_show_labels(true),
+        );
     }
 
-    fn log_ground_truth(&self) {
-        let pts: Vec<glam::Vec3> = self.ground_truth.iter().flatten().map(vec3).collect();
-        if pts.len() >= 2 {
-            self.log(
-                paths::GROUND_TRUTH,
-                &rerun::LineStrips3D::new([pts])
-                    .with_colors([color(GROUND_TRUTH_COLOR)])
-                    .with_radii([rerun::Radius::new_ui_points(1.5)]),
-            );
-        }
+    fn log_estimated(&self, t: &Trajectory) {
+        let pts: Vec<Vec3> = t.poses().iter().map(|p| p.translation).collect();
+        self.log_track(
+            paths::ESTIMATED,
+            paths::MAP_ESTIMATED,
+            &pts,
+            ESTIMATED_COLOR,
+            "estimated",
+        );
+    }
+
+    fn log_odometry(&self, pts: &[Vec3]) {
+        self.log_track(
+            paths::ODOMETRY,
+            paths::MAP_ODOMETRY,
+            pts,
+            ODOMETRY_COLOR,
+            "odometry only",
+        );
+    }
+
+    fn log_ground_truth(&self, pts: &[Vec3]) {
+        self.log_track(
+            paths::GROUND_TRUTH,
+            paths::MAP_GROUND_TRUTH,
+            pts,
+            GROUND_TRUTH_COLOR,
+            "ground truth",
+        );
     }
 
     fn log_keyframes(&self, poses: impl Iterator<Item = Sim3>) {
@@ -370,20 +541,36 @@ impl RerunObserver {
             paths::KEYFRAMES,
             &rerun::Points3D::new(pts)
                 .with_colors([color(KEYFRAME_COLOR)])
-                .with_radii([rerun::Radius::new_ui_points(4.0)]),
+                .with_radii([rerun::Radius::new_ui_points(1.5)]),
         );
     }
 
-    /// Loop edges of the keyframe graph as segments between the keyframes' current positions;
-    /// edges the robust solver rejected in red.
-    fn log_loops(&self, keyframe_poses: &[Sim3], edges: &[GraphEdge], rejected: &[usize]) {
+    /// Odometry-only position of frame `index`.
+    fn odometry_at(&self, index: usize) -> Option<Vec3> {
+        let i = self.frame_indices.binary_search(&index).ok()?;
+        self.odometry.get(i).copied()
+    }
+
+    /// Loop edges of the keyframe graph, in 3-D and on the map: from the query keyframe's
+    /// odometry-only position (where odometry alone put it) to the matched keyframe's current
+    /// position; edges the robust solver rejected in red.
+    fn log_loops(
+        &self,
+        keyframe_frames: &[usize],
+        keyframe_poses: &[Sim3],
+        edges: &[GraphEdge],
+        rejected: &[usize],
+    ) {
         let mut strips = Vec::new();
         let mut colors = Vec::new();
         for (i, e) in edges.iter().enumerate().filter(|(_, e)| e.is_loop) {
-            let (Some(a), Some(b)) = (keyframe_poses.get(e.from), keyframe_poses.get(e.to)) else {
+            let (Some(m), Some(q)) = (
+                keyframe_poses.get(e.from),
+                keyframe_frames.get(e.to).and_then(|&f| self.odometry_at(f)),
+            ) else {
                 continue;
             };
-            strips.push([vec3(&a.translation), vec3(&b.translation)]);
+            strips.push([q, m.translation]);
             colors.push(color(if rejected.contains(&i) {
                 REJECTED_COLOR
             } else {
@@ -393,12 +580,25 @@ impl RerunObserver {
         if strips.is_empty() {
             return;
         }
+        let world: Vec<[glam::Vec3; 2]> = strips.iter().map(|[a, b]| [vec3(a), vec3(b)]).collect();
         self.log(
             paths::LOOPS,
-            &rerun::LineStrips3D::new(strips)
-                .with_colors(colors)
+            &rerun::LineStrips3D::new(world)
+                .with_colors(colors.clone())
                 .with_radii([rerun::Radius::new_ui_points(2.0)]),
         );
+        if let Some(m) = &self.map {
+            let map: Vec<[[f32; 2]; 2]> = strips
+                .iter()
+                .map(|[a, b]| [m.project(a), m.project(b)])
+                .collect();
+            self.log(
+                paths::MAP_LOOPS,
+                &rerun::LineStrips2D::new(map)
+                    .with_colors(colors)
+                    .with_radii([rerun::Radius::new_ui_points(2.5)]),
+            );
+        }
     }
 
     /// Appends a keyframe descriptor (unit-normalised) and its row of cosine similarities.
@@ -460,21 +660,97 @@ impl RerunObserver {
             &rerun::TextLog::new(text).with_level(rerun::TextLogLevel::INFO),
         );
     }
+
+    /// Bounds of the finished run's trajectories, in the world and on the map.
+    fn bounds(&self, tracks: &[&[Vec3]]) -> Option<SceneBounds> {
+        let m = self.map?;
+        let mut world = [[f64::INFINITY; 3], [f64::NEG_INFINITY; 3]];
+        let mut map = [[f64::INFINITY, f64::NEG_INFINITY]; 2];
+        for p in tracks.iter().flat_map(|t| t.iter()) {
+            for k in 0..3 {
+                world[0][k] = world[0][k].min(p[k]);
+                world[1][k] = world[1][k].max(p[k]);
+            }
+            let q = m.project(p);
+            for k in 0..2 {
+                map[k][0] = map[k][0].min(f64::from(q[k]));
+                map[k][1] = map[k][1].max(f64::from(q[k]));
+            }
+        }
+        if !world[0][0].is_finite() {
+            return None;
+        }
+        // A margin of 8 % of the larger side (at least 1 m) around the map.
+        let side = (map[0][1] - map[0][0]).max(map[1][1] - map[1][0]);
+        let pad = (0.08 * side).max(1.0);
+        for r in &mut map {
+            r[0] -= pad;
+            r[1] += pad;
+        }
+        Some(SceneBounds {
+            map,
+            world,
+            up: [m.up.x, m.up.y, m.up.z],
+        })
+    }
+
+    fn send_blueprint(&mut self, bounds: Option<&SceneBounds>) {
+        if self.blueprint_sent {
+            return;
+        }
+        self.blueprint_sent = true;
+        if let Err(e) = send_blueprint(&self.rec, &review_layout(&self.contents, bounds)) {
+            self.fail("blueprint", e.to_string());
+        }
+    }
 }
 
 impl Observer for RerunObserver {
     fn on_frame(&mut self, frame: &Frame, out: &FrameOutput, slam: &Slam) {
+        let first = self.frame_indices.is_empty();
         self.set_time(out.index, out.timestamp);
         self.last_time = Some((out.index, out.timestamp));
+        if first {
+            self.map = Some(MapBasis::from_pose(&out.world_from_cam));
+            self.contents.ground_truth = out.ground_truth.is_some();
+            self.contents.loop_closer = slam.has_loop_closer();
+            self.contents.images = self.opts.images_every > 0;
+            if self.streaming {
+                // Loops cannot be known in advance.
+                self.contents.loops = self.contents.loop_closer;
+            }
+        }
+        self.frame_indices.push(out.index);
+        self.odometry.push(out.odometry_world_from_cam.translation);
         self.log(
             paths::CAMERA,
             &rerun::Transform3D::from(&out.world_from_cam),
         );
-        let scale = self.log_camera_image(frame);
+        if let Some(m) = &self.map {
+            self.log(
+                paths::MAP_CAMERA,
+                &rerun::Points2D::new([m.project(&out.world_from_cam.translation)])
+                    .with_colors([color(CAMERA_COLOR)])
+                    .with_radii([rerun::Radius::new_ui_points(4.0)]),
+            );
+        }
+        let every = self.opts.images_every;
+        let with_image = every > 0 && (self.frame_indices.len() - 1) % every == 0;
+        let scale = if with_image {
+            Some(self.log_camera_image(frame))
+        } else {
+            None
+        };
         if let Some(est) = &out.odometry {
-            self.log_flow(est, scale);
+            self.contents.dense_flow |= est.flow.is_some();
+            if let Some(scale) = scale {
+                self.log_flow(est, scale);
+            }
             self.scalar(paths::INLIERS, est.inliers as f64);
             self.scalar(paths::PARALLAX, est.parallax_px);
+            if self.streaming {
+                self.send_blueprint(None);
+            }
         }
 
         // Error so far: the estimate changed everywhere after a graph optimisation.
@@ -482,7 +758,13 @@ impl Observer for RerunObserver {
             .push(out.ground_truth.map(|g| g.translation));
         let graph_changed = out.graph_updated || self.graph_changed;
         self.graph_changed = false;
-        let trajectory = (out.is_keyframe || graph_changed).then(|| slam.trajectory());
+        if out.is_keyframe {
+            self.keyframes_since_trajectory = self.keyframes_since_trajectory.saturating_add(1);
+        }
+        let relog = graph_changed
+            || (out.is_keyframe
+                && self.keyframes_since_trajectory >= self.opts.trajectory_every.max(1));
+        let trajectory = relog.then(|| slam.trajectory());
         match &trajectory {
             Some(t) if graph_changed => {
                 self.ate = RunningSim3Ate::from_pairs(
@@ -512,8 +794,11 @@ impl Observer for RerunObserver {
         self.scalar(paths::LOOP_COUNT, slam.loop_closures().len() as f64);
 
         if let Some(t) = &trajectory {
-            self.log_trajectory(paths::ESTIMATED, t, ESTIMATED_COLOR);
-            self.log_ground_truth();
+            self.keyframes_since_trajectory = 0;
+            self.log_estimated(t);
+            let gt: Vec<Vec3> = self.ground_truth.iter().flatten().copied().collect();
+            self.log_ground_truth(&gt);
+            self.log_odometry(&self.odometry);
             self.log_keyframes(slam.keyframe_poses().into_iter().map(|(_, p)| p));
         }
         if out.is_keyframe
@@ -522,22 +807,25 @@ impl Observer for RerunObserver {
                 .checked_sub(1)
                 .and_then(|id| slam.keyframe_descriptor(id))
         {
+            self.contents.descriptors = true;
             self.add_descriptor(d);
         }
         for l in &out.loop_closures {
+            self.contents.loops = true;
             self.scalar(paths::LOOP_SCORE, f64::from(l.score));
             self.event(format!(
-                "loop: frame {} matched frame {} (score {:.3}, {} inliers, scale {:.3})",
+                "loop: frame {} matched {} (score {:.3}, {} inliers, scale {:.3})",
                 l.query, l.matched, l.score, l.inliers, l.matched_from_query.scale
             ));
         }
         if !out.loop_closures.is_empty() || graph_changed {
-            let poses: Vec<Sim3> = slam.keyframe_poses().into_iter().map(|(_, p)| p).collect();
-            self.log_loops(&poses, slam.edges(), slam.rejected_edges());
+            let (frames, poses): (Vec<usize>, Vec<Sim3>) =
+                slam.keyframe_poses().into_iter().unzip();
+            self.log_loops(&frames, &poses, slam.edges(), slam.rejected_edges());
         }
         if graph_changed {
             self.event(format!(
-                "pose graph optimised: {} keyframes, {} edges, {} loop edges rejected",
+                "graph optimised: {} keyframes, {} edges, {} loop edges rejected",
                 slam.keyframe_count(),
                 slam.edges().len(),
                 slam.rejected_edges().len()
@@ -549,6 +837,10 @@ impl Observer for RerunObserver {
         {
             self.log_similarity();
         }
+        self.frames_since_scalars += 1;
+        if self.frames_since_scalars >= self.opts.scalar_batch.max(1) {
+            self.flush_scalars();
+        }
     }
 
     fn on_graph_optimized(&mut self, _slam: &Slam) {
@@ -556,17 +848,32 @@ impl Observer for RerunObserver {
     }
 
     fn on_finish(&mut self, result: &SlamResult) {
+        self.flush_scalars();
         if let Some((index, timestamp)) = self.last_time {
             self.set_time(index, timestamp);
         }
-        self.log_trajectory(paths::ESTIMATED, &result.trajectory, ESTIMATED_COLOR);
-        self.log_trajectory(paths::ODOMETRY, &result.odometry_trajectory, ODOMETRY_COLOR);
-        match &result.ground_truth {
-            Some(gt) => self.log_trajectory(paths::GROUND_TRUTH, gt, GROUND_TRUTH_COLOR),
-            None => self.log_ground_truth(),
-        }
+        let odometry: Vec<Vec3> = result
+            .odometry_trajectory
+            .poses()
+            .iter()
+            .map(|p| p.translation)
+            .collect();
+        let estimated: Vec<Vec3> = result
+            .trajectory
+            .poses()
+            .iter()
+            .map(|p| p.translation)
+            .collect();
+        let ground_truth: Vec<Vec3> = match &result.ground_truth {
+            Some(gt) => gt.poses().iter().map(|p| p.translation).collect(),
+            None => self.ground_truth.iter().flatten().copied().collect(),
+        };
+        self.log_estimated(&result.trajectory);
+        self.log_odometry(&odometry);
+        self.log_ground_truth(&ground_truth);
         self.log_keyframes(result.keyframe_poses.iter().copied());
         self.log_loops(
+            &result.keyframes,
             &result.keyframe_poses,
             &result.edges,
             &result.rejected_edges,
@@ -574,5 +881,12 @@ impl Observer for RerunObserver {
         if self.descriptors_since_log > 0 {
             self.log_similarity();
         }
+        self.contents.loops |= !result.loop_closures.is_empty();
+        let bounds = self.bounds(&[
+            estimated.as_slice(),
+            odometry.as_slice(),
+            ground_truth.as_slice(),
+        ]);
+        self.send_blueprint(bounds.as_ref());
     }
 }

@@ -88,6 +88,27 @@ pub struct Args {
     /// Stream the run to a Rerun viewer at URL (default rerun+http://127.0.0.1:9876/proxy).
     #[arg(long, value_name = "URL", num_args = 0..=1)]
     connect: Option<Option<String>>,
+    /// Rerun recording: log the camera image (with its tracks and flow) every N frames; 0 logs
+    /// no images.
+    #[arg(long, value_name = "N", default_value_t = flowloop_rerun_defaults::IMAGES_EVERY)]
+    rrd_images_every: usize,
+    /// Rerun recording: longest side of the logged images, pixels (0: full size).
+    #[arg(long, value_name = "PX", default_value_t = flowloop_rerun_defaults::IMAGE_SIDE)]
+    rrd_image_side: u32,
+    /// Rerun recording: JPEG quality of the logged images (1-100).
+    #[arg(long, value_name = "Q", default_value_t = flowloop_rerun_defaults::JPEG_QUALITY,
+          value_parser = clap::value_parser!(u8).range(1..=100))]
+    rrd_jpeg_quality: u8,
+}
+
+/// Defaults of the recording flags (those of `flowloop::viz::RerunOptions`).
+mod flowloop_rerun_defaults {
+    /// Images every 2 frames.
+    pub const IMAGES_EVERY: usize = 2;
+    /// 320 pixels on the longer side.
+    pub const IMAGE_SIDE: u32 = 320;
+    /// JPEG quality 75.
+    pub const JPEG_QUALITY: u8 = 75;
 }
 
 /// Options of the `synth` source.
@@ -144,6 +165,9 @@ mod recording {
                         .as_ref()
                         .map_or_else(|| "synth".to_string(), |p| p.display().to_string()),
                 ),
+                images_every: a.rrd_images_every,
+                max_image_side: a.rrd_image_side,
+                jpeg_quality: Some(a.rrd_jpeg_quality),
                 ..RerunOptions::default()
             };
             let (observer, handle) = RerunObserver::new(sink, opts)?;
