@@ -695,7 +695,7 @@ impl SavingServer {
 
     /// Processes of the server's group still running (`/proc/PID/stat` field 5).
     fn group_members(&self) -> Vec<u32> {
-        let pgid = self.child.id();
+        let pgid = self.child.id().to_string();
         let mut members = Vec::new();
         for entry in std::fs::read_dir("/proc").unwrap().flatten() {
             let Ok(pid) = entry.file_name().to_string_lossy().parse::<u32>() else {
@@ -709,7 +709,7 @@ impl SavingServer {
                 continue;
             };
             let fields: Vec<&str> = rest.split_whitespace().collect();
-            if fields.first() != Some(&"Z") && fields.get(2) == Some(&pgid.to_string().as_str()) {
+            if fields.first() != Some(&"Z") && fields.get(2) == Some(&pgid.as_str()) {
                 members.push(pid);
             }
         }
