@@ -461,7 +461,7 @@ fn sigterm_stops_the_run_and_finishes_the_files() {
     let n = assert_complete_lines(&dir.path().join("out/t.txt"));
     let stdout = text(&out.stdout);
     assert!(stdout.contains(&format!("{n} frames in")), "{n}: {stdout}");
-    assert!(n >= 8 && n < 2000);
+    assert!((8..2000).contains(&n), "{n} lines");
     assert!(read_g2o(&dir.path().join("out/g.g2o")).unwrap().num_nodes() >= 1);
     #[cfg(feature = "mcap")]
     {

@@ -51,14 +51,16 @@ pub fn unit(h: u32) -> f32 {
 #[inline]
 pub fn value_noise(x: f32, y: f32, seed: u32) -> f32 {
     let (fx, fy) = (ffloor(x), ffloor(y));
+    // Far-away samples saturate the lattice index; the hash only needs neighbours, so wrap.
     let (ix, iy) = (fx as i32, fy as i32);
+    let (jx, jy) = (ix.wrapping_add(1), iy.wrapping_add(1));
     let (tx, ty) = (x - fx, y - fy);
     let sx = tx * tx * (3.0 - 2.0 * tx);
     let sy = ty * ty * (3.0 - 2.0 * ty);
     let a = unit(hash2(ix, iy, seed));
-    let b = unit(hash2(ix + 1, iy, seed));
-    let c = unit(hash2(ix, iy + 1, seed));
-    let d = unit(hash2(ix + 1, iy + 1, seed));
+    let b = unit(hash2(jx, iy, seed));
+    let c = unit(hash2(ix, jy, seed));
+    let d = unit(hash2(jx, jy, seed));
     let ab = a + (b - a) * sx;
     let cd = c + (d - c) * sx;
     ab + (cd - ab) * sy
@@ -165,6 +167,19 @@ pub fn add3(a: [f32; 3], b: [f32; 3]) -> [f32; 3] {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// A ray that grazes the ground far away samples the noise at coordinates beyond `i32`: the
+    /// lattice index saturates, and its neighbour must not overflow (it did in debug builds,
+    /// found by the README's demo run).
+    #[test]
+    fn value_noise_far_away_stays_in_range() {
+        for x in [3.0e9f32, -3.0e9, f32::MAX, i32::MAX as f32] {
+            let v = value_noise(x, x, 7);
+            assert!((0.0..=1.0).contains(&v), "{x}: {v}");
+            let f = fbm(x, 1.0, 7, 0.5, 4, 0.01);
+            assert!(f.is_finite(), "{x}: {f}");
+        }
+    }
 
     #[test]
     fn pulse_is_box_filter_of_indicator() {

@@ -735,7 +735,7 @@ impl Observer for RerunObserver {
             );
         }
         let every = self.opts.images_every;
-        let with_image = every > 0 && (self.frame_indices.len() - 1) % every == 0;
+        let with_image = every > 0 && (self.frame_indices.len() - 1).is_multiple_of(every);
         let scale = if with_image {
             Some(self.log_camera_image(frame))
         } else {
