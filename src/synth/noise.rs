@@ -51,10 +51,11 @@ pub fn unit(h: u32) -> f32 {
 #[inline]
 pub fn value_noise(x: f32, y: f32, seed: u32) -> f32 {
     let (fx, fy) = (ffloor(x), ffloor(y));
-    // Far-away samples saturate the lattice index; the hash only needs neighbours, so wrap.
+    // Beyond 2³¹ (a ray grazing the ground far away) the lattice index saturates: wrap its
+    // neighbour and clamp the fraction, so the value stays a noise value in [0, 1].
     let (ix, iy) = (fx as i32, fy as i32);
     let (jx, jy) = (ix.wrapping_add(1), iy.wrapping_add(1));
-    let (tx, ty) = (x - fx, y - fy);
+    let (tx, ty) = ((x - fx).clamp(0.0, 1.0), (y - fy).clamp(0.0, 1.0));
     let sx = tx * tx * (3.0 - 2.0 * tx);
     let sy = ty * ty * (3.0 - 2.0 * ty);
     let a = unit(hash2(ix, iy, seed));
