@@ -14,6 +14,8 @@
 #                   the run checks panics, overflows (debug assertions are on) and hangs; use
 #                   "address" for ASan)
 #   FUZZ_RSS_MB     libFuzzer's memory limit (default 2048)
+#   FUZZ_RUNS       stop a target after this many executions too (default: no limit), e.g.
+#                   `FUZZ_RUNS=1000000 fuzz/run.sh 600` runs each for 10^6 executions or 10 min
 # A crash stops that target's run (libFuzzer's default) and is reported; reproduce it with
 # `cargo +nightly fuzz run -s none --features mcap,learned TARGET artifacts/TARGET/crash-...`, minimise it with `cargo +nightly
 # fuzz tmin TARGET FILE`, and keep it as a unit test of the reader.
@@ -25,6 +27,7 @@ shift || true
 features="${FUZZ_FEATURES:-mcap,learned}"
 sanitizer="${FUZZ_SANITIZER:-none}"
 rss="${FUZZ_RSS_MB:-2048}"
+runs="${FUZZ_RUNS:--1}"
 data="${FLOWLOOP_SHARED_DATA:-../../shared/data}"
 fuzz=(cargo +nightly fuzz)
 
@@ -106,22 +109,23 @@ done
 # --- build once, run each target ---------------------------------------------------------------
 "${fuzz[@]}" build -s "$sanitizer" --features "$features" >&2
 bin="target/$(rustc +nightly -vV | sed -n 's/^host: //p')/release"
-printf '%-20s %12s %8s %8s %8s %6s\n' target executions exec/s cov ft crashes
+printf '%-20s %12s %8s %8s %8s %8s %6s\n' target executions exec/s seconds cov ft crashes
 for t in "${targets[@]}"; do
   [ -n "$t" ] || continue
   mkdir -p "corpus/$t" "artifacts/$t"
   before=$(find "artifacts/$t" -type f | wc -l)
+  t0=$SECONDS
   log="artifacts/$t.log"
   # The binary built above, run directly: `cargo fuzz run` would rebuild after any source
   # change and, after a crash, build a debug copy to print the input.
-  "$bin/$t" -artifact_prefix="artifacts/$t/" -max_total_time="$secs" -rss_limit_mb="$rss" \
+  "$bin/$t" -artifact_prefix="artifacts/$t/" -max_total_time="$secs" -runs="$runs" -rss_limit_mb="$rss" \
     -timeout=10 -print_final_stats=1 "corpus/$t" >"$log" 2>&1 || true
   after=$(find "artifacts/$t" -type f | wc -l)
   execs=$(sed -n 's/^stat::number_of_executed_units: *//p' "$log" | tail -n 1)
   rate=$(sed -n 's/^stat::average_exec_per_sec: *//p' "$log" | tail -n 1)
   cov=$(grep -o 'cov: [0-9]*' "$log" | tail -n 1 | cut -d' ' -f2)
   ft=$(grep -o 'ft: [0-9]*' "$log" | tail -n 1 | cut -d' ' -f2)
-  printf '%-20s %12s %8s %8s %8s %6s\n' "$t" "${execs:-?}" "${rate:-?}" "${cov:-?}" "${ft:-?}" "$((after - before))"
+  printf '%-20s %12s %8s %8s %8s %8s %6s\n' "$t" "${execs:-?}" "${rate:-?}" "$((SECONDS - t0))" "${cov:-?}" "${ft:-?}" "$((after - before))"
   if [ "$after" -gt "$before" ]; then
     grep -m 3 -E "panicked|ERROR: libFuzzer|SUMMARY" "$log" | sed 's/^/    /' || true
   fi

@@ -5,7 +5,9 @@
 use flowloop::geometry::{Mat6, PinholeIntrinsics, Se3, Vec3, Vec6};
 use flowloop::input::{Frame, FrameImage};
 use flowloop::odometry::{Odometry, OdometryError, OdometryEstimate, ScaleSource};
-use flowloop::pipeline::{KeyframePolicy, PipelineError, Slam, SlamBuilder, SlamConfig};
+use flowloop::pipeline::{
+    KeyframePolicy, LoopClosureKind, PipelineError, Slam, SlamBuilder, SlamConfig,
+};
 
 fn assert_send<T: Send>() {}
 
@@ -110,6 +112,25 @@ fn config_reads_from_toml() {
     assert_eq!(slam.config().keyframes.min_parallax_px, 7.5);
     assert!(slam.config().ground_truth_scale);
     assert!(SlamBuilder::from_toml("odometry = \"magic\"").is_err());
+    for (name, kind) in [
+        ("none", LoopClosureKind::None),
+        ("raw", LoopClosureKind::Raw),
+        ("student", LoopClosureKind::Student),
+        ("triple", LoopClosureKind::Triple),
+    ] {
+        assert_eq!(name.parse::<LoopClosureKind>().unwrap(), kind);
+        let b = SlamBuilder::from_toml(&format!("loop_closure = \"{name}\"")).unwrap();
+        let learned = matches!(kind, LoopClosureKind::Student | LoopClosureKind::Triple);
+        if cfg!(feature = "learned") || !learned {
+            assert_eq!(
+                b.build().unwrap().has_loop_closer(),
+                kind != LoopClosureKind::None
+            );
+        } else {
+            assert!(b.build().is_err(), "{name} without the learned feature");
+        }
+    }
+    assert!("thumbnails".parse::<LoopClosureKind>().is_err());
 }
 
 /// Odometry with a yaw bias per step, so the chained trajectory drifts.
@@ -221,6 +242,14 @@ fn loop_closure_corrects_drift_through_the_pose_graph() {
         after < 0.3 * before,
         "loop closure did not reduce the error: {before} -> {after}"
     );
+    // The oracle's loops are right, and they close revisits (frames 126 apart on the circle).
+    let ev = flowloop::pipeline::evaluate_run(&r).unwrap().unwrap();
+    let l = &ev.loops;
+    eprintln!("{l:?}");
+    assert_eq!(l.accepted, r.loop_closures.len());
+    assert_eq!(l.precision, Some(1.0), "{:?}", l.wrong);
+    assert!(l.revisits > 0 && l.revisits_closed > 0, "{l:?}");
+    assert!(l.revisits_closed <= l.revisits);
 }
 
 /// The oracle closer, failing on its `fail_at`-th keyframe (1-based) after recording it, as a

@@ -213,6 +213,7 @@ fn a_run_held_at_the_first_pose_is_evaluated_unaligned() {
         trajectory: held.clone(),
         odometry_trajectory: held,
         ground_truth: Some(gt),
+        frame_indices: (0..10).collect(),
         keyframes: vec![0],
         keyframe_poses: vec![flowloop::geometry::Sim3::identity()],
         edges: Vec::new(),

@@ -18,10 +18,11 @@
 //! 5. Report ([`report`]): a text table or JSON, and a PNG plot ([`plot`]).
 //!
 //! Every formula is in the docs of the submodule that implements it: [`io`], [`align`](mod@align),
-//! [`metrics`], [`tartan`], [`place`].
+//! [`metrics`], [`tartan`], [`place`], [`loops`].
 
 pub mod align;
 pub mod io;
+pub mod loops;
 pub mod metrics;
 pub mod place;
 pub mod plot;
@@ -30,6 +31,7 @@ pub mod tartan;
 
 pub use self::align::{Alignment, AlignmentTransform, Umeyama, align, umeyama};
 pub use self::io::{Association, PoseSeries, associate, detect_format, pair_up, read_poses};
+pub use self::loops::{LoopCriteria, LoopEvaluation, evaluate_loops};
 pub use self::metrics::{
     DeltaUnit, ErrorSeries, KITTI_LENGTHS, KITTI_STEP, KittiDrift, LengthDrift, RpeOptions,
     RpeRelation, Segment, Stats, ape_translation, kitti_drift, rpe, rpe_pairs, segment_errors,

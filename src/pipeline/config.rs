@@ -86,15 +86,23 @@ impl std::str::FromStr for OdometryKind {
     }
 }
 
-/// Which place descriptor proposes loop closures.
+/// Which place descriptor proposes loop closures. All kinds share the descriptor database, the
+/// gating and the ORB + 5-point + Sim(3) verification of
+/// [`crate::place_recognition::DescriptorLoopCloser`]; they differ in the retrieval descriptor.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
 pub enum LoopClosureKind {
     /// No loop closure: odometry only.
     None,
-    /// The raw-thumbnail descriptor with ORB + 5-point + Sim(3) verification (no weights needed).
+    /// The raw-thumbnail descriptor (no weights needed).
     #[default]
     Raw,
+    /// The distilled ASHT-KD student (paper B) of the shipped `weights/vpr/student.safetensors`
+    /// (needs the `learned` feature).
+    Student,
+    /// The triple head's MixVPR descriptor of the embedded `tiny` network (paper A; needs the
+    /// `learned` feature). It runs its own backbone pass on each keyframe.
+    Triple,
 }
 
 impl std::str::FromStr for LoopClosureKind {
@@ -103,7 +111,11 @@ impl std::str::FromStr for LoopClosureKind {
         match s {
             "none" => Ok(Self::None),
             "raw" => Ok(Self::Raw),
-            other => Err(format!("unknown loop closure '{other}' (none, raw)")),
+            "student" => Ok(Self::Student),
+            "triple" => Ok(Self::Triple),
+            other => Err(format!(
+                "unknown loop closure '{other}' (none, raw, student, triple)"
+            )),
         }
     }
 }

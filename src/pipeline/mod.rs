@@ -28,7 +28,7 @@ use crate::geometry::{Mat7, Se3, Sim3, Trajectory};
 use crate::input::Frame;
 use crate::odometry::{GeometricOdometry, Odometry, OdometryError, OdometryEstimate};
 use crate::place_recognition::{
-    DescriptorLoopCloser, KeyframeInfo, LoopCloser, LoopClosure, PlaceError,
+    DescriptorLoopCloser, KeyframeInfo, LoopCloser, LoopCloserParams, LoopClosure, PlaceError,
 };
 use std::time::Instant;
 
@@ -183,6 +183,8 @@ pub struct SlamResult {
     pub odometry_trajectory: Trajectory,
     /// Ground truth of the frames that had it, `None` if some frame lacked it.
     pub ground_truth: Option<Trajectory>,
+    /// Frame index of each pose of `trajectory` (increasing; not necessarily from 0).
+    pub frame_indices: Vec<usize>,
     /// Frame index of each keyframe.
     pub keyframes: Vec<usize>,
     /// Keyframe poses `world_from_kf` after the last optimisation.
@@ -314,12 +316,10 @@ impl SlamBuilder {
                 }
             },
         };
-        let loop_closer = self.loop_closer.or_else(|| match self.config.loop_closure {
-            LoopClosureKind::None => None,
-            LoopClosureKind::Raw => Some(Box::new(DescriptorLoopCloser::raw(
-                self.config.loop_closer.clone(),
-            )) as Box<dyn LoopCloser>),
-        });
+        let loop_closer = match self.loop_closer {
+            Some(l) => Some(l),
+            None => loop_closer_of(self.config.loop_closure, &self.config.loop_closer)?,
+        };
         // Loops need a graph to act on: the Sim(3) keyframe graph unless one is supplied.
         let graph = match (self.graph, &loop_closer) {
             (Some(g), _) => Some(g),
@@ -678,6 +678,7 @@ impl Slam {
             trajectory,
             odometry_trajectory,
             ground_truth: (all_gt && !gt.is_empty()).then_some(gt),
+            frame_indices: self.frames.iter().map(|f| f.index).collect(),
             keyframes: self.keyframes.iter().map(|k| k.frame_index).collect(),
             keyframe_poses: self.keyframes.iter().map(|k| k.world_from_kf).collect(),
             edges: std::mem::take(&mut self.edges),
@@ -726,6 +727,33 @@ pub fn write_graph_g2o(path: &std::path::Path, result: &SlamResult) -> Result<()
     Ok(())
 }
 
+/// The loop closer of `kind` with `params`; `None` for [`LoopClosureKind::None`].
+fn loop_closer_of(
+    kind: LoopClosureKind,
+    params: &LoopCloserParams,
+) -> Result<Option<Box<dyn LoopCloser>>> {
+    let params = params.clone();
+    Ok(Some(match kind {
+        LoopClosureKind::None => return Ok(None),
+        LoopClosureKind::Raw => Box::new(DescriptorLoopCloser::raw(params)),
+        #[cfg(feature = "learned")]
+        LoopClosureKind::Student => Box::new(DescriptorLoopCloser::student(None, params)?),
+        #[cfg(feature = "learned")]
+        LoopClosureKind::Triple => Box::new(DescriptorLoopCloser::new(
+            Box::new(crate::place_recognition::learned::TripleHeadDescriber::shipped()?),
+            params,
+        )),
+        #[cfg(not(feature = "learned"))]
+        LoopClosureKind::Student | LoopClosureKind::Triple => {
+            return Err(ConfigError::MissingFeature {
+                what: "a learned place descriptor",
+                feature: "learned",
+            }
+            .into());
+        }
+    }))
+}
+
 /// Information of an odometry edge between keyframes: rotation well measured, translation
 /// reasonably, scale change weakly (monocular scale drifts).
 fn odometry_information() -> Mat7 {
@@ -746,17 +774,23 @@ pub struct RunEvaluation {
     pub odometry: crate::eval::Evaluation,
     /// APE of the loop-corrected trajectory.
     pub corrected: crate::eval::Evaluation,
+    /// Precision of the accepted loops and recall over the true revisits, by
+    /// [`crate::eval::LoopCriteria::default`].
+    pub loops: crate::eval::LoopEvaluation,
 }
 
 /// APE of the odometry-only and the corrected trajectories of a run against the ground truth the
 /// frames carried, Sim(3)-aligned (monocular scale); when the estimate is degenerate for
-/// Umeyama (constant or collinear positions) the unaligned errors instead, with the reason.
+/// Umeyama (constant or collinear positions) the unaligned errors instead, with the reason; and
+/// the loop closures against the true revisits ([`crate::eval::evaluate_loops`]).
 /// `None` without ground truth (or with fewer than 3 frames).
 ///
 /// # Errors
 /// [`crate::eval::EvalError`] for failures other than a degenerate alignment.
 pub fn evaluate_run(r: &SlamResult) -> Result<Option<RunEvaluation>, crate::eval::EvalError> {
-    use crate::eval::{Alignment, EvalConfig, EvalError, evaluate_trajectories};
+    use crate::eval::{
+        Alignment, EvalConfig, EvalError, LoopCriteria, evaluate_loops, evaluate_trajectories,
+    };
     let Some(gt) = &r.ground_truth else {
         return Ok(None);
     };
@@ -778,10 +812,28 @@ pub fn evaluate_run(r: &SlamResult) -> Result<Option<RunEvaluation>, crate::eval
         Err(EvalError::Degenerate(why)) => (Alignment::None, Some(why), with(Alignment::None)?),
         Err(e) => return Err(e),
     };
+    // Frame indices to positions in the trajectory (and its ground truth).
+    let position = |frame: usize| {
+        r.frame_indices.binary_search(&frame).map_err(|_| {
+            EvalError::Mismatch(format!("frame {frame} is not in the run's trajectory"))
+        })
+    };
+    let keyframes = r
+        .keyframes
+        .iter()
+        .map(|&k| position(k))
+        .collect::<Result<Vec<_>, _>>()?;
+    let loops = r
+        .loop_closures
+        .iter()
+        .map(|l| Ok((position(l.query)?, position(l.matched)?)))
+        .collect::<Result<Vec<_>, EvalError>>()?;
+    let loops = evaluate_loops(gt.poses(), &keyframes, &loops, &LoopCriteria::default())?;
     Ok(Some(RunEvaluation {
         alignment,
         sim3_failure,
         odometry,
         corrected,
+        loops,
     }))
 }

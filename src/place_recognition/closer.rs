@@ -115,6 +115,7 @@ impl DescriptorLoopCloser {
         let name = match describer.name() {
             "raw" => "raw+orb",
             "student" => "student+orb",
+            "triple" => "triple+orb",
             _ => "descriptor+orb",
         };
         Self {

@@ -882,6 +882,11 @@ impl Observer for RerunObserver {
             self.log_similarity();
         }
         self.contents.loops |= !result.loop_closures.is_empty();
+        if self.contents.loop_closer
+            && let Ok(Some(ev)) = crate::pipeline::evaluate_run(result)
+        {
+            self.event(ev.loops.to_string());
+        }
         let bounds = self.bounds(&[
             estimated.as_slice(),
             odometry.as_slice(),

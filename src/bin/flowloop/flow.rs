@@ -2,7 +2,7 @@
 
 use anyhow::{Context, Result, bail};
 use candle_core::Device;
-use flowloop::formats::write_flo;
+use flowloop::formats::{FlowField, read_flo, write_flo};
 use flowloop::geometry::PinholeIntrinsics;
 use flowloop::heads::{DualTaskNet, Estimator, ModelConfig};
 use flowloop::input::{FrameImage, read_calibration_file};
@@ -37,6 +37,9 @@ pub struct Args {
     /// Threads (default: all cores).
     #[arg(long)]
     threads: Option<usize>,
+    /// Ground-truth `.flo` of the pair: also print the end-point error, and that of zero flow.
+    #[arg(long)]
+    gt: Option<PathBuf>,
 }
 
 /// Parses `WxH`.
@@ -125,5 +128,23 @@ pub fn run(args: Args) -> Result<()> {
         rv.y,
         rv.z
     );
+    if let Some(path) = &args.gt {
+        let gt = read_flo(path)?;
+        let epe = r.flow.epe(&gt, None).with_context(|| {
+            format!(
+                "{} is {}x{} with no known pixel, or not the pair's {w}x{h}",
+                path.display(),
+                gt.width,
+                gt.height
+            )
+        })?;
+        let zero = FlowField::zeros(gt.width, gt.height)
+            .epe(&gt, None)
+            .unwrap_or(f64::NAN);
+        println!(
+            "EPE {epe:.3} px against {} (zero flow: {zero:.3} px)",
+            path.display()
+        );
+    }
     Ok(())
 }

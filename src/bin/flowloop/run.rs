@@ -42,7 +42,9 @@ pub struct Args {
     /// `tiny` network; `[learned]` in --config sets its input size, weights and pose source).
     #[arg(long)]
     odometry: Option<OdometryKind>,
-    /// Loop closure: `raw` (thumbnail retrieval + ORB/5-point/Sim(3) verification) or `none`.
+    /// Loop closure: the retrieval descriptor, `raw` (thumbnails, the default), `student` (the
+    /// distilled recognizer of weights/vpr/student.safetensors) or `triple` (the tiny network's
+    /// MixVPR head), each verified by ORB + 5-point + Sim(3); or `none`.
     #[arg(long)]
     loop_closure: Option<LoopClosureKind>,
     /// KITTI camera (0-3).
@@ -422,6 +424,7 @@ pub fn run(a: Args) -> Result<()> {
                     j["ape_unaligned"] = eval::report::json(&ev.corrected);
                 }
             }
+            j["loop_evaluation"] = serde_json::to_value(&ev.loops)?;
         }
         println!("{}", serde_json::to_string_pretty(&j)?);
     } else {
@@ -448,6 +451,9 @@ pub fn run(a: Args) -> Result<()> {
             ),
             None if a.eval => println!("no ground truth to evaluate against"),
             None => {}
+        }
+        if let Some(ev) = &evals {
+            println!("{}", ev.loops);
         }
         if let (Some(out), Ok(_)) = (&a.out, &written) {
             println!("trajectory written to {}", out.display());

@@ -1,0 +1,243 @@
+//! Loop-closure evaluation against ground truth: were the accepted loops right, and were the
+//! places that the run revisited closed?
+//!
+//! # Conventions
+//! - Two frames show **the same place** when their true camera centres are at most
+//!   [`LoopCriteria::max_distance_m`] apart and their optical axes (the cameras' `+z`) differ by
+//!   at most [`LoopCriteria::max_angle_deg`], and they are at least
+//!   [`LoopCriteria::min_frame_gap`] frames apart (nearby frames always look alike; they are not
+//!   a loop).
+//! - **Precision**: the fraction of the accepted loops (query, matched) whose two frames show the
+//!   same place. `None` when no loop was accepted: a precision of nothing proves nothing.
+//! - **Recall**: over the **true revisits**, the keyframes that show the place of some earlier
+//!   keyframe, the fraction for which at least one correct loop was accepted (a loop closes the
+//!   revisit of its query). `None` when the run has no revisit.
+
+use super::EvalError;
+use crate::geometry::{Se3, Vec3};
+use serde::{Deserialize, Serialize};
+
+/// When two frames show the same place.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+pub struct LoopCriteria {
+    /// Largest distance between the true camera centres, in ground-truth units (metres).
+    pub max_distance_m: f64,
+    /// Largest angle between the true optical axes, degrees.
+    pub max_angle_deg: f64,
+    /// Fewest frames between the two frames.
+    pub min_frame_gap: usize,
+}
+
+impl Default for LoopCriteria {
+    /// 10 m, 30 degrees, 100 frames: a revisit of a street from the same direction, as a loop
+    /// closer with a 60-90 degree field of view can verify it, and well after the camera left.
+    fn default() -> Self {
+        Self {
+            max_distance_m: 10.0,
+            max_angle_deg: 30.0,
+            min_frame_gap: 100,
+        }
+    }
+}
+
+impl LoopCriteria {
+    /// True if frames `a` and `b` (indices into `gt`, `world_from_cam`) show the same place.
+    fn same_place(&self, gt: &[Se3], a: usize, b: usize) -> bool {
+        if a.abs_diff(b) < self.min_frame_gap {
+            return false;
+        }
+        let (pa, pb) = (&gt[a], &gt[b]);
+        let axis = |p: &Se3| p.rotation * Vec3::z();
+        let cos = axis(pa).dot(&axis(pb)).clamp(-1.0, 1.0);
+        (pa.translation - pb.translation).norm() <= self.max_distance_m
+            && cos.acos().to_degrees() <= self.max_angle_deg
+    }
+}
+
+/// What [`evaluate_loops`] found.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct LoopEvaluation {
+    /// The criteria used.
+    pub criteria: LoopCriteria,
+    /// Loops accepted by the run.
+    pub accepted: usize,
+    /// Accepted loops whose frames show the same place.
+    pub correct: usize,
+    /// `correct / accepted`; `None` without accepted loops.
+    pub precision: Option<f64>,
+    /// Keyframes that show the place of an earlier keyframe.
+    pub revisits: usize,
+    /// Revisits with at least one correct accepted loop.
+    pub revisits_closed: usize,
+    /// `revisits_closed / revisits`; `None` without revisits.
+    pub recall: Option<f64>,
+    /// The accepted loops that were wrong, `(query, matched)` frame indices.
+    pub wrong: Vec<(usize, usize)>,
+}
+
+impl std::fmt::Display for LoopEvaluation {
+    /// One line: precision, recall and the criteria.
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        let pct =
+            |x: Option<f64>| x.map_or_else(|| "n/a".to_owned(), |x| format!("{:.0} %", 100.0 * x));
+        let c = &self.criteria;
+        write!(
+            f,
+            "loops vs ground truth: precision {} ({} of {} accepted correct), recall {} ({} of {} \
+             revisited keyframes closed; same place: within {} m and {} deg, at least {} frames \
+             apart)",
+            pct(self.precision),
+            self.correct,
+            self.accepted,
+            pct(self.recall),
+            self.revisits_closed,
+            self.revisits,
+            c.max_distance_m,
+            c.max_angle_deg,
+            c.min_frame_gap
+        )
+    }
+}
+
+/// Precision of the accepted `loops` (`(query, matched)` frame indices) and recall over the true
+/// revisits among `keyframes` (frame indices, in order), against the ground truth `gt`
+/// (`world_from_cam` of every frame), by `criteria` (see the module docs).
+///
+/// # Errors
+/// [`EvalError::Mismatch`] if a keyframe or loop frame index is outside `gt`.
+pub fn evaluate_loops(
+    gt: &[Se3],
+    keyframes: &[usize],
+    loops: &[(usize, usize)],
+    criteria: &LoopCriteria,
+) -> Result<LoopEvaluation, EvalError> {
+    let check = |what: &str, i: usize| {
+        if i < gt.len() {
+            Ok(())
+        } else {
+            Err(EvalError::Mismatch(format!(
+                "{what} frame {i} is beyond the {} ground-truth poses",
+                gt.len()
+            )))
+        }
+    };
+    for &k in keyframes {
+        check("keyframe", k)?;
+    }
+    for &(q, m) in loops {
+        check("loop query", q)?;
+        check("loop match", m)?;
+    }
+    let mut correct = 0;
+    let mut wrong = Vec::new();
+    for &(q, m) in loops {
+        if criteria.same_place(gt, q, m) {
+            correct += 1;
+        } else {
+            wrong.push((q, m));
+        }
+    }
+    let mut revisits = 0;
+    let mut revisits_closed = 0;
+    for (i, &q) in keyframes.iter().enumerate() {
+        if keyframes[..i]
+            .iter()
+            .any(|&m| criteria.same_place(gt, q, m))
+        {
+            revisits += 1;
+            if loops
+                .iter()
+                .any(|&(lq, lm)| lq == q && criteria.same_place(gt, lq, lm))
+            {
+                revisits_closed += 1;
+            }
+        }
+    }
+    let ratio = |a: usize, b: usize| (b > 0).then(|| a as f64 / b as f64);
+    Ok(LoopEvaluation {
+        criteria: *criteria,
+        accepted: loops.len(),
+        correct,
+        precision: ratio(correct, loops.len()),
+        revisits,
+        revisits_closed,
+        recall: ratio(revisits_closed, revisits),
+        wrong,
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::geometry::Quat;
+
+    /// A camera at `(x, 0, 0)` looking along `+z` turned by `yaw_deg` about `y`.
+    fn cam(x: f64, yaw_deg: f64) -> Se3 {
+        Se3::new(
+            Quat::from_axis_angle(&Vec3::y_axis(), yaw_deg.to_radians()),
+            Vec3::new(x, 0.0, 0.0),
+        )
+    }
+
+    fn criteria() -> LoopCriteria {
+        LoopCriteria {
+            max_distance_m: 5.0,
+            max_angle_deg: 20.0,
+            min_frame_gap: 10,
+        }
+    }
+
+    /// Frames 0..40 on a line out and back: frame `i` and frame `39 - i` are at the same spot,
+    /// the way back turned by 180 degrees except for the last ten frames, which turn again.
+    fn out_and_back() -> Vec<Se3> {
+        (0..40)
+            .map(|i| {
+                let x = if i < 20 { i as f64 } else { (39 - i) as f64 };
+                let yaw = if (20..30).contains(&i) { 180.0 } else { 0.0 };
+                cam(x, yaw)
+            })
+            .collect()
+    }
+
+    #[test]
+    fn precision_and_recall_count_by_distance_angle_and_gap() {
+        let gt = out_and_back();
+        // Keyframes every 3rd frame. Frames 30..39 sit at x 9..0 facing +z like frames 0..9.
+        let keyframes: Vec<usize> = (0..40).step_by(3).collect();
+        // Frame 33 (x 6) vs 6 (x 6): correct. 36 (x 3) vs 0 (x 0): correct (3 m). 21 (x 18, facing
+        // back) vs 18 (x 18): wrong (angle, gap). 39 (x 0) vs 27 (x 12): wrong (distance).
+        let loops = [(33, 6), (36, 0), (21, 18), (39, 27)];
+        let e = evaluate_loops(&gt, &keyframes, &loops, &criteria()).unwrap();
+        assert_eq!((e.accepted, e.correct), (4, 2));
+        assert_eq!(e.precision, Some(0.5));
+        assert_eq!(e.wrong, vec![(21, 18), (39, 27)]);
+        // Revisits: keyframes 30, 33, 36, 39 (x 9, 6, 3, 0, facing +z) each have an earlier
+        // keyframe within 5 m facing +z (0, 3, 6, 9); 21..27 face back. Closed: 33 and 36.
+        assert_eq!(e.revisits, 4);
+        assert_eq!(e.revisits_closed, 2);
+        assert_eq!(e.recall, Some(0.5));
+        assert!(
+            e.to_string().starts_with(
+                "loops vs ground truth: precision 50 % (2 of 4 accepted correct), recall 50 % (2 of 4"
+            ),
+            "{e}"
+        );
+    }
+
+    #[test]
+    fn nothing_accepted_has_no_precision_and_no_revisit_has_no_recall() {
+        let gt: Vec<Se3> = (0..50).map(|i| cam(i as f64 * 2.0, 0.0)).collect();
+        let e = evaluate_loops(&gt, &[0, 10, 20, 30, 40], &[], &criteria()).unwrap();
+        assert_eq!(e.precision, None);
+        assert_eq!(e.recall, None);
+        assert_eq!(e.revisits, 0);
+        assert!(e.to_string().contains("precision n/a (0 of 0"), "{e}");
+    }
+
+    #[test]
+    fn a_frame_beyond_the_ground_truth_is_an_error() {
+        let gt = out_and_back();
+        let e = evaluate_loops(&gt, &[0, 5], &[(40, 0)], &criteria()).unwrap_err();
+        assert!(e.to_string().contains("frame 40"), "{e}");
+    }
+}
