@@ -135,6 +135,7 @@ def main():
     ap.add_argument("--interval", type=float, default=5, help="seconds between samples")
     ap.add_argument("--stable", type=int, default=4, help="unchanged samples that end the wait")
     ap.add_argument("--chromium", default=shutil.which("chromium") or "chromium")
+    ap.add_argument("--samples", help="also save every sampled screenshot in this folder")
     args = ap.parse_args()
 
     rrd = os.path.abspath(args.rrd)
@@ -196,6 +197,9 @@ def main():
             else:
                 unchanged = 0
             samples.append((t, shot))
+            if args.samples:
+                os.makedirs(args.samples, exist_ok=True)
+                shot.save(os.path.join(args.samples, f"{len(samples):03d}-{t:06.1f}s.png"))
             print(f"{t:7.1f} s: {'unchanged' if unchanged else 'changing'}", file=sys.stderr)
             if unchanged >= args.stable:
                 break

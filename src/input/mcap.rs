@@ -342,6 +342,9 @@ impl MessageStream {
 fn read_summary(path: &Path) -> Option<mcap::Summary> {
     let mut f = File::open(path).ok()?;
     let size = f.metadata().ok()?.len();
+    if !summary_records_are_sound(&mut f, size)? {
+        return None;
+    }
     let mut reader =
         SummaryReader::new_with_options(SummaryReaderOptions::default().with_file_size(size));
     while let Some(event) = reader.next_event() {
@@ -357,6 +360,62 @@ fn read_summary(path: &Path) -> Option<mcap::Summary> {
         }
     }
     reader.finish()
+}
+
+/// Walks the summary section's record headers (opcode, length) from the footer's
+/// `summary_start` to the footer: `Some(true)` when every record fits in the section and is of
+/// a kind that belongs there (schema, channel and the indexes / statistics), or the file has no
+/// summary; `Some(false)` otherwise, and then the summary is not handed to `mcap`'s parser,
+/// which panics on a short attachment record there (mcap 0.26, `read.rs:176`; found by the
+/// `mcap` fuzz target). `None` when the file cannot be read.
+fn summary_records_are_sound(f: &mut File, size: u64) -> Option<bool> {
+    // Footer record (opcode, u64 length 20, summary_start, summary_offset_start, crc) + magic.
+    const FOOTER_LEN: u64 = 1 + 8 + 20;
+    let Some(footer_at) = size.checked_sub(FOOTER_LEN + 8) else {
+        return Some(true); // too short for a footer: mcap reports that
+    };
+    let mut footer = [0u8; FOOTER_LEN as usize];
+    f.seek(std::io::SeekFrom::Start(footer_at)).ok()?;
+    f.read_exact(&mut footer).ok()?;
+    let le = |b: &[u8]| u64::from_le_bytes(b.try_into().unwrap_or([0; 8]));
+    // mcap reads the footer's fields at fixed offsets whatever its length field says.
+    if footer[0] != op::FOOTER {
+        return Some(true); // not a footer: mcap reports that
+    }
+    let start = le(&footer[9..17]);
+    if start == 0 {
+        return Some(true); // no summary section
+    }
+    if start >= footer_at {
+        return Some(false);
+    }
+    let mut section = vec![0u8; usize::try_from(footer_at - start).ok()?];
+    f.seek(std::io::SeekFrom::Start(start)).ok()?;
+    f.read_exact(&mut section).ok()?;
+    let mut at = 0usize;
+    while at < section.len() {
+        let Some(header) = section.get(at..at + 9) else {
+            return Some(false);
+        };
+        let summary_kind = matches!(
+            header[0],
+            op::SCHEMA
+                | op::CHANNEL
+                | op::CHUNK_INDEX
+                | op::ATTACHMENT_INDEX
+                | op::METADATA_INDEX
+                | op::STATISTICS
+                | op::SUMMARY_OFFSET
+        );
+        let end = usize::try_from(le(&header[1..9]))
+            .ok()
+            .and_then(|n| (at + 9).checked_add(n));
+        match end {
+            Some(end) if summary_kind && end <= section.len() => at = end,
+            _ => return Some(false),
+        }
+    }
+    Some(true)
 }
 
 // =============================================================================================
@@ -1665,6 +1724,45 @@ mod tests {
         let e = McapSource::open(&path, None).err().map(|e| e.to_string());
         let e = e.unwrap_or_default();
         assert!(e.contains("attachment.mcap"), "{e}");
+    }
+
+    /// `fuzz/run.sh` (target `mcap`, 10^6-execution run): a footer whose summary section holds
+    /// an attachment record too short for its CRC. mcap 0.26's summary reader panics on it
+    /// (`read.rs:176`); the source reads such a file without its summary.
+    #[test]
+    fn a_short_attachment_in_the_summary_is_not_parsed() {
+        #[rustfmt::skip]
+        const BAG: [u8; 105] = [
+            0xd1, 0xd1, 0xd1, 0xd1, 0x43, 0x41, 0x50, 0x02, 0x30, 0x0a, 0x09, 0x29, 0x00, 0x00,
+            0x00, 0x00, 0x00, 0x00, 0x00, 0x00, 0x00, 0x00, 0x00, 0x00, 0x00, 0x04, 0x00, 0x00,
+            0x01, 0x00, 0x00, 0x00, 0x00, 0x00, 0x00, 0x08, 0x00, 0x00, 0x00, 0x00, 0x00, 0x00,
+            0x00, 0x00, 0x00, 0x00, 0x00, 0x00, 0x00, 0x00, 0x00, 0x00, 0x00, 0x00, 0xff, 0x00,
+            0x1b, 0x00, 0x20, 0x2b, 0x25, 0x00, 0x00, 0x0a, 0x00, 0x00, 0x00, 0x00, 0x02, 0x00,
+            0x1b, 0x00, 0x20, 0x2b, 0x00, 0x00, 0x00, 0x0a, 0x00, 0x00, 0x00, 0x00, 0x00, 0x00,
+            0x00, 0x00, 0x00, 0x35, 0x00, 0x00, 0xfd, 0x02, 0x00, 0x00, 0x00, 0x00, 0x72, 0x89,
+            0x4d, 0x43, 0x41, 0x50, 0x30, 0x0d, 0x0a,
+        ];
+        let dir = tempfile::tempdir().unwrap_or_else(|e| panic!("{e}"));
+        let path = dir.path().join("summary.mcap");
+        std::fs::write(&path, BAG).unwrap_or_else(|e| panic!("{e}"));
+        assert!(read_summary(&path).is_none());
+        if let Err(e) = McapSource::open(&path, None) {
+            assert!(e.to_string().contains("summary.mcap"), "{e}");
+        }
+        // The same with a footer whose length field is not 20 (mcap reads the fields anyway).
+        #[rustfmt::skip]
+        const BAG2: [u8; 96] = [
+            0xd1, 0xd1, 0xd1, 0xd1, 0x43, 0x41, 0x50, 0x02, 0x30, 0x0a, 0x09, 0x29, 0x00, 0x00,
+            0x00, 0x00, 0x00, 0x00, 0x00, 0x00, 0x00, 0x00, 0x00, 0x00, 0x00, 0x04, 0x52, 0x00,
+            0x01, 0x00, 0x00, 0x00, 0x00, 0x00, 0x00, 0x06, 0x00, 0x00, 0x00, 0x04, 0x00, 0x00,
+            0x00, 0x00, 0x00, 0x00, 0x00, 0x00, 0x00, 0x00, 0x00, 0x00, 0x00, 0x00, 0x00, 0x04,
+            0x52, 0x00, 0xd1, 0x02, 0x00, 0x1b, 0x00, 0x20, 0x2b, 0x00, 0x00, 0x00, 0x0a, 0x00,
+            0x00, 0x00, 0x00, 0x00, 0x00, 0x00, 0x00, 0x00, 0x30, 0x00, 0x00, 0xfd, 0x02, 0x00,
+            0x00, 0x00, 0x00, 0x72, 0x89, 0x4d, 0x43, 0x41, 0x50, 0x30, 0x0d, 0x0a,
+        ];
+        std::fs::write(&path, BAG2).unwrap_or_else(|e| panic!("{e}"));
+        assert!(read_summary(&path).is_none());
+        let _ = McapSource::open(&path, None).map(|src| src.take(8).count());
     }
 
     #[test]

@@ -19,11 +19,11 @@
 //!   [`RerunOptions::max_image_side`]) and the odometry's evidence on it (sparse tracks coloured
 //!   with the Middlebury flow wheel, and the dense flow field colour-coded when the backend has
 //!   one).
-//! - Every [`RerunOptions::trajectory_every`] keyframes, after each graph optimisation and at the
-//!   end: the estimated, ground-truth and odometry-only trajectories in 3-D (`world/trajectory/*`)
+//! - Every [`RerunOptions::trajectory_every`] keyframes (a graph optimisation in between is
+//!   shown then) and at the end: the estimated, ground-truth and odometry-only trajectories in 3-D (`world/trajectory/*`)
 //!   and on the map (`map/*`), and the keyframe positions.
 //! - Each keyframe with a descriptor adds a row to the keyframe similarity matrix (logged as a
-//!   `Tensor` every [`RerunOptions::similarity_every`] keyframes, after each loop and at the end).
+//!   `Tensor` every [`RerunOptions::similarity_every`] keyframes and at the end).
 //! - Each accepted loop and each graph optimisation: loop edges from the query's odometry-only
 //!   position to the matched keyframe (green accepted, red rejected by the robust solver), a text
 //!   event and the loop's retrieval score.
@@ -126,13 +126,12 @@ pub struct RerunOptions {
     /// Log the image, its tracks and the dense flow every this many frames (the first frame
     /// always); 0 logs no images.
     pub images_every: usize,
-    /// Re-log the trajectories and keyframes every this many keyframes (and after each graph
-    /// optimisation and at the end).
+    /// Re-log the trajectories and keyframes every this many keyframes (showing the graph
+    /// optimisations since the last time) and at the end.
     pub trajectory_every: usize,
     /// Scalars are sent as columns every this many frames (and at the end).
     pub scalar_batch: usize,
-    /// Log the similarity matrix every this many keyframes with descriptors (and after each
-    /// loop and at the end).
+    /// Log the similarity matrix every this many keyframes with descriptors (and at the end).
     pub similarity_every: usize,
     /// The similarity matrix is subsampled to at most this many rows and columns when logged.
     pub max_similarity_side: usize,
@@ -151,7 +150,7 @@ impl Default for RerunOptions {
             trajectory_every: 5,
             scalar_batch: 50,
             similarity_every: 10,
-            max_similarity_side: 256,
+            max_similarity_side: 128,
             flush_timeout_s: 10.0,
         }
     }

@@ -150,6 +150,8 @@ pub struct RerunObserver {
     descriptors_since_log: usize,
     keyframes_since_trajectory: usize,
     graph_changed: bool,
+    /// The graph moved the estimate since the trajectories were last logged.
+    estimate_moved: bool,
     last_time: Option<(usize, f64)>,
     /// Scalars not sent yet, per entity.
     scalars: Vec<(&'static str, Series)>,
@@ -222,6 +224,7 @@ impl RerunObserver {
             descriptors_since_log: 0,
             keyframes_since_trajectory: usize::MAX,
             graph_changed: false,
+            estimate_moved: false,
             last_time: None,
             scalars: Vec::new(),
             frames_since_scalars: 0,
@@ -756,17 +759,20 @@ impl Observer for RerunObserver {
         // Error so far: the estimate changed everywhere after a graph optimisation.
         self.ground_truth
             .push(out.ground_truth.map(|g| g.translation));
+        // A graph optimisation moves the whole estimate; it is shown (and the ATE recomputed) at
+        // the next re-log, at most `trajectory_every` keyframes later, so that a run with a
+        // loop at every keyframe does not re-log every trajectory at every keyframe.
         let graph_changed = out.graph_updated || self.graph_changed;
         self.graph_changed = false;
+        self.estimate_moved |= graph_changed;
         if out.is_keyframe {
             self.keyframes_since_trajectory = self.keyframes_since_trajectory.saturating_add(1);
         }
-        let relog = graph_changed
-            || (out.is_keyframe
-                && self.keyframes_since_trajectory >= self.opts.trajectory_every.max(1));
+        let relog = (out.is_keyframe || graph_changed)
+            && self.keyframes_since_trajectory >= self.opts.trajectory_every.max(1);
         let trajectory = relog.then(|| slam.trajectory());
         match &trajectory {
-            Some(t) if graph_changed => {
+            Some(t) if std::mem::take(&mut self.estimate_moved) => {
                 self.ate = RunningSim3Ate::from_pairs(
                     t.poses()
                         .iter()
@@ -831,10 +837,7 @@ impl Observer for RerunObserver {
                 slam.rejected_edges().len()
             ));
         }
-        if self.descriptors_since_log > 0
-            && (self.descriptors_since_log >= self.opts.similarity_every.max(1)
-                || !out.loop_closures.is_empty())
-        {
+        if self.descriptors_since_log >= self.opts.similarity_every.max(1) {
             self.log_similarity();
         }
         self.frames_since_scalars += 1;
