@@ -393,9 +393,11 @@ impl Observer for Capture {
 fn kitti_recording_holds_every_readme_entity_with_the_pipelines_values() {
     let dir = tempdir();
     let rrd = dir.path().join("kitti.rrd");
-    // Images (and so tracks) every frame, so that each estimate's tracks can be checked.
+    // Images (and so tracks) every frame, so that each estimate's tracks can be checked; the
+    // trajectories at every keyframe, so that each graph optimisation is shown at its frame.
     let opts = RerunOptions {
         images_every: 1,
+        trajectory_every: 1,
         ..RerunOptions::default()
     };
     let (observer, handle) = RerunObserver::new(RerunSink::File(rrd.clone()), opts).unwrap();

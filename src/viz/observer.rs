@@ -885,7 +885,8 @@ impl Observer for RerunObserver {
             self.log_similarity();
         }
         self.contents.loops |= !result.loop_closures.is_empty();
-        if self.contents.loop_closer
+        // With accepted loops (so with the event log): were they right?
+        if self.contents.loops
             && let Ok(Some(ev)) = crate::pipeline::evaluate_run(result)
         {
             self.event(ev.loops.to_string());
