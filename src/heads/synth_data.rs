@@ -10,7 +10,7 @@
 //!   conditions and from perturbed viewpoints (yaw, lateral and forward offsets); the label is
 //!   the place index.
 //! - **Layered pairs** (optional, `layered_pairs` per step): FlyingChairs-style flow-only pairs
-//!   ([`layered_pair`]) textured with views of the training worlds.
+//!   ([`layered_pair`](super::layered_pair)) textured with views of the training worlds.
 //! - **Grey pairs** (optional, probability `grayscale` per pair): both frames converted to luma.
 //! - **Held-out pairs**: the same generator on worlds never used for training.
 //!
@@ -43,7 +43,7 @@ pub struct SynthDataConfig {
     pub sizes: Vec<[u32; 2]>,
     /// VO pairs per step.
     pub pairs: usize,
-    /// Layered flow-only pairs per step ([`layered_pair`]), at the VO size, textured with views
+    /// Layered flow-only pairs per step ([`layered_pair`](super::layered_pair)), at the VO size, textured with views
     /// of the training worlds.
     #[serde(default)]
     pub layered_pairs: usize,
