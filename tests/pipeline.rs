@@ -131,6 +131,13 @@ fn config_reads_from_toml() {
         }
     }
     assert!("thumbnails".parse::<LoopClosureKind>().is_err());
+    // The distilled student is the default where it is compiled in.
+    let default = SlamConfig::default().loop_closure;
+    if cfg!(feature = "learned") {
+        assert_eq!(default, LoopClosureKind::Student);
+    } else {
+        assert_eq!(default, LoopClosureKind::Raw);
+    }
 }
 
 /// Odometry with a yaw bias per step, so the chained trajectory drifts.
@@ -201,9 +208,9 @@ fn ate(traj: &flowloop::geometry::Trajectory, gt: &flowloop::geometry::Trajector
     }
 }
 
-#[test]
-fn loop_closure_corrects_drift_through_the_pose_graph() {
-    // One full circle (126 frames of 0.05 rad) and a bit more.
+/// The drifting odometry on the circle with `closer` and the Sim(3) graph backend; keyframes by
+/// parallax only.
+fn drifting_circle(closer: Box<dyn flowloop::place_recognition::LoopCloser>) -> Slam {
     let config = SlamConfig {
         keyframes: KeyframePolicy {
             min_parallax_px: 8.0,
@@ -212,16 +219,22 @@ fn loop_closure_corrects_drift_through_the_pose_graph() {
         },
         ..SlamConfig::default()
     };
-    let mut slam = SlamBuilder::new(config)
+    SlamBuilder::new(config)
         .odometry(Box::new(DriftingOdometry {
             inner: ScriptedOdometry { last: None },
         }))
-        .loop_closer(Box::new(OracleLoopCloser {
-            keyframes: Vec::new(),
-        }))
+        .loop_closer(closer)
         .graph_backend(Box::new(flowloop::pipeline::Sim3GraphBackend::default()))
         .build()
-        .unwrap();
+        .unwrap()
+}
+
+#[test]
+fn loop_closure_corrects_drift_through_the_pose_graph() {
+    // One full circle (126 frames of 0.05 rad) and a bit more.
+    let mut slam = drifting_circle(Box::new(OracleLoopCloser {
+        keyframes: Vec::new(),
+    }));
     let mut updated = 0;
     for i in 0..140 {
         let out = slam.process(&frame(i, circle_pose(i))).unwrap();
@@ -250,6 +263,100 @@ fn loop_closure_corrects_drift_through_the_pose_graph() {
     assert_eq!(l.precision, Some(1.0), "{:?}", l.wrong);
     assert!(l.revisits > 0 && l.revisits_closed > 0, "{l:?}");
     assert!(l.revisits_closed <= l.revisits);
+}
+
+/// The oracle closer, reporting the first loop it finds as a candidate that verification
+/// rejected (as a verifier that failed on it would) and accepting the others.
+struct RejectingCloser {
+    inner: OracleLoopCloser,
+    found: usize,
+    rejected: Vec<flowloop::place_recognition::RejectedCandidate>,
+}
+
+impl flowloop::place_recognition::LoopCloser for RejectingCloser {
+    fn name(&self) -> &'static str {
+        "rejecting"
+    }
+    fn process_keyframe(
+        &mut self,
+        kf: &flowloop::place_recognition::KeyframeInfo,
+        frame: &Frame,
+    ) -> Result<
+        Vec<flowloop::place_recognition::LoopClosure>,
+        flowloop::place_recognition::PlaceError,
+    > {
+        let found =
+            flowloop::place_recognition::LoopCloser::process_keyframe(&mut self.inner, kf, frame)?;
+        let mut accepted = Vec::new();
+        for l in found {
+            self.found += 1;
+            if self.found == 1 {
+                self.rejected
+                    .push(flowloop::place_recognition::RejectedCandidate {
+                        query: l.query,
+                        matched: l.matched,
+                        score: l.score,
+                        reason: flowloop::place_recognition::Rejection::FewMatches(3),
+                    });
+            } else {
+                accepted.push(l);
+            }
+        }
+        Ok(accepted)
+    }
+    fn take_rejected(&mut self) -> Vec<flowloop::place_recognition::RejectedCandidate> {
+        std::mem::take(&mut self.rejected)
+    }
+}
+
+/// Rejected candidates travel from the closer to the frame output, the run's result, its summary
+/// and the loop evaluation (a rejected true revisit is the verifier's miss).
+#[test]
+fn rejected_candidates_are_reported_and_split_the_missed_revisits() {
+    let mut slam = drifting_circle(Box::new(RejectingCloser {
+        inner: OracleLoopCloser {
+            keyframes: Vec::new(),
+        },
+        found: 0,
+        rejected: Vec::new(),
+    }));
+    let mut per_frame = Vec::new();
+    for i in 0..140 {
+        let out = slam.process(&frame(i, circle_pose(i))).unwrap();
+        assert!(out.is_keyframe || out.rejected_candidates.is_empty());
+        per_frame.extend(out.rejected_candidates);
+    }
+    let r = slam.finish();
+    assert_eq!(
+        r.rejected_candidates.len(),
+        1,
+        "{:?}",
+        r.rejected_candidates
+    );
+    assert_eq!(per_frame, r.rejected_candidates);
+    let c = &r.rejected_candidates[0];
+    assert!(r.keyframes.contains(&c.query) && r.keyframes.contains(&c.matched));
+    assert!(
+        c.to_string().starts_with(&format!(
+            "frame {} -> {} (score 1.00): 3 ORB matches",
+            c.query, c.matched
+        )),
+        "{c}"
+    );
+    assert_eq!(
+        r.rejection_summary().as_deref(),
+        Some("verification rejected 1 candidate: matches 1")
+    );
+    let l = flowloop::pipeline::evaluate_run(&r).unwrap().unwrap().loops;
+    assert_eq!(l.revisits_rejected, 1, "{l:?}");
+    assert!(
+        l.revisits_closed + l.revisits_rejected <= l.revisits,
+        "{l:?}"
+    );
+    assert!(
+        !r.loop_closures.iter().any(|a| a.query == c.query),
+        "the rejected revisit was not closed otherwise"
+    );
 }
 
 /// The oracle closer, failing on its `fail_at`-th keyframe (1-based) after recording it, as a

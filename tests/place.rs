@@ -9,8 +9,8 @@ use flowloop::geometry::{PinholeIntrinsics, Quat, Se3, Sim3, Vec3};
 use flowloop::input::FrameImage;
 use flowloop::place_recognition::{
     CompressedIndex, Describer, DescriptorDatabase, EntryMeta, IndexParams, KeyframeFeatures,
-    Match, PlaceError, QueryOptions, RawDescriptor, SpatialGate, TemporalWindow, VerifyParams, dot,
-    evaluate_recall, l2_normalize, load_images, verify_pair,
+    Match, PlaceError, QueryOptions, RawDescriptor, Rejection, SpatialGate, TemporalWindow,
+    VerifyParams, dot, evaluate_recall, l2_normalize, load_images, verify_pair,
 };
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -539,10 +539,62 @@ fn verification_rejects_unrelated_views() {
     assert!(r.is_err(), "{r:?}");
 }
 
+/// A revisit whose local maps share no point (the query has none): the translation length
+/// comes from the matched keyframe's map alone (2-D/3-D), the scale stays unmeasured.
+#[test]
+fn without_shared_points_the_translation_comes_from_the_matched_map() {
+    let mut v = two_views(12, 20, 1.0);
+    for p in &mut v.query.points {
+        *p = None;
+    }
+    let r = verify_pair(&v.query, &v.matched, &VerifyParams::default()).expect("2-D/3-D");
+    assert!(r.translation_measured && !r.scale_measured);
+    assert!(r.sim3_inliers >= 250, "{} 2-D/3-D inliers", r.sim3_inliers);
+    let rot_err = (v.truth.rotation.inverse() * r.matched_from_query.rotation)
+        .angle()
+        .to_degrees();
+    assert!(rot_err < 0.05, "rotation error {rot_err} deg");
+    // Noise-free pixels (f32): the translation in the matched map's metres to 1 cm.
+    let t_err = (r.matched_from_query.translation - v.truth.translation).norm();
+    assert!(t_err < 0.01, "translation error {t_err}");
+    assert_eq!(r.matched_from_query.scale, 1.0);
+    let info = &r.information;
+    assert!(info[(0, 0)] > 1.0 && info[(3, 3)] > 1.0);
+    // The unmeasured scale: negligible, but the edge stays usable by the graph solver
+    // (condition number 1e8, the solver accepts up to 1e12).
+    let largest = info.diagonal().max();
+    assert!(
+        info[(6, 6)] <= 1e-7 * largest && info[(6, 6)] >= 1e-9 * largest,
+        "{info}"
+    );
+    let eig = info.symmetric_eigenvalues();
+    assert!(eig.min() > 1e-10 * eig.max(), "{eig}");
+    // Without the stage the pair is rejected for want of shared points.
+    let off = VerifyParams {
+        matched_map_translation: false,
+        ..VerifyParams::default()
+    };
+    let r = verify_pair(&v.query, &v.matched, &off);
+    assert!(matches!(r, Err(Rejection::FewPoints(_))), "{r:?}");
+
+    // Eight shared points, too few for the 3-D/3-D fit, still give the relative scale.
+    let mut v = two_views(14, 20, 2.5);
+    for p in v.query.points.iter_mut().skip(8) {
+        *p = None;
+    }
+    let r = verify_pair(&v.query, &v.matched, &VerifyParams::default()).expect("2-D/3-D");
+    assert!(r.translation_measured && r.scale_measured);
+    let ds = r.matched_from_query.scale / v.truth.scale - 1.0;
+    assert!(ds.abs() < 1e-3, "scale error {ds}");
+    let t_err = (r.matched_from_query.translation - v.truth.translation).norm();
+    assert!(t_err < 0.01, "translation error {t_err}");
+    assert!(r.information[(6, 6)] > 1.0);
+}
+
 #[test]
 fn rotation_only_loops_say_so_in_their_information() {
     let mut v = two_views(12, 20, 1.0);
-    for p in &mut v.query.points {
+    for p in v.query.points.iter_mut().chain(&mut v.matched.points) {
         *p = None;
     }
     let strict = verify_pair(&v.query, &v.matched, &VerifyParams::default());
@@ -1156,6 +1208,9 @@ mod synthetic_loop {
     pub(super) struct Run {
         pub report: LoopReport,
         pub loops: Vec<LoopClosure>,
+        /// Candidates verification rejected, and the closer's counters.
+        pub rejected: Vec<flowloop::place_recognition::RejectedCandidate>,
+        pub stats: flowloop::place_recognition::CloserStats,
         /// Frame index -> (ground truth, local scale).
         pub truth: std::collections::HashMap<usize, (Se3, f64)>,
         pub memory_per_keyframe: f64,
@@ -1186,6 +1241,7 @@ mod synthetic_loop {
             .collect();
         let k = *laps[0].intrinsics_ref();
         let mut loops = Vec::new();
+        let mut rejected = Vec::new();
         let mut keyframes = Vec::new();
         let mut truth = std::collections::HashMap::new();
         let mut pose = Se3::identity();
@@ -1215,6 +1271,8 @@ mod synthetic_loop {
                     local_scale: 1.0,
                 };
                 loops.extend(closer.process_keyframe(&info, &f).expect("keyframe"));
+                rejected.extend(closer.take_rejected());
+                assert!(closer.take_rejected().is_empty(), "take_rejected empties");
                 keyframes.push((f.index, gt));
                 truth.insert(f.index, (gt, s));
                 kf += 1;
@@ -1230,6 +1288,8 @@ mod synthetic_loop {
         Run {
             report,
             loops,
+            rejected,
+            stats: closer.stats().clone(),
             truth,
             memory_per_keyframe: closer.memory_bytes() as f64 / kf as f64,
         }
@@ -1298,6 +1358,35 @@ mod synthetic_loop {
         assert!(r.report.findable >= 10, "{:?}", r.report);
         assert_eq!(r.report.precision, 1.0, "{:?}", r.report);
         assert!(r.report.recall >= 0.3, "{:?}", r.report);
+        // Every verified candidate was accepted or reported as rejected, with its stage.
+        let st = &r.stats;
+        assert!(!r.rejected.is_empty(), "{st:?}");
+        assert_eq!(st.candidates, st.accepted + r.rejected.len(), "{st:?}");
+        let by_stage = |stage: &str| {
+            r.rejected
+                .iter()
+                .filter(|c| c.reason.stage() == stage)
+                .count()
+        };
+        assert_eq!(
+            [
+                st.rejected_matches,
+                st.rejected_essential,
+                st.rejected_points,
+                st.rejected_rotation
+            ],
+            ["matches", "essential", "points", "rotation"].map(by_stage),
+            "{st:?}"
+        );
+        for c in &r.rejected {
+            // Never a recent keyframe (10 keyframes of 8 frames at least), and a reason in words.
+            assert!(c.matched + 80 <= c.query, "{c}");
+            assert!(
+                !c.reason.to_string().is_empty()
+                    && c.to_string().contains(&format!("frame {}", c.query)),
+                "{c}"
+            );
+        }
         assert!(
             LoopReport::max(&r.report.rotation_errors_deg) < 1.0,
             "{:?}",

@@ -218,6 +218,7 @@ fn a_run_held_at_the_first_pose_is_evaluated_unaligned() {
         keyframe_poses: vec![flowloop::geometry::Sim3::identity()],
         edges: Vec::new(),
         loop_closures: Vec::new(),
+        rejected_candidates: Vec::new(),
         rejected_edges: Vec::new(),
         odometry_held: 9,
     };

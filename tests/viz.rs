@@ -150,6 +150,7 @@ fn expected_views(dense_flow: bool) -> Vec<String> {
         descriptors: true,
         loop_closer: true,
         loops: false,
+        rejections: false,
         images: true,
     };
     review_layout(&contents, None)

@@ -12,6 +12,9 @@
 //! - **Recall**: over the **true revisits**, the keyframes that show the place of some earlier
 //!   keyframe, the fraction for which at least one correct loop was accepted (a loop closes the
 //!   revisit of its query). `None` when the run has no revisit.
+//! - A revisit that was not closed is **rejected** when retrieval proposed a keyframe of the same
+//!   place and geometric verification rejected it, and **not retrieved** otherwise: the first
+//!   is the verifier's miss, the second the place recognizer's.
 
 use super::EvalError;
 use crate::geometry::{Se3, Vec3};
@@ -71,12 +74,15 @@ pub struct LoopEvaluation {
     pub revisits_closed: usize,
     /// `revisits_closed / revisits`; `None` without revisits.
     pub recall: Option<f64>,
+    /// Revisits not closed for which verification rejected a candidate of the same place.
+    pub revisits_rejected: usize,
     /// The accepted loops that were wrong, `(query, matched)` frame indices.
     pub wrong: Vec<(usize, usize)>,
 }
 
 impl std::fmt::Display for LoopEvaluation {
-    /// One line: precision, recall and the criteria.
+    /// One line: precision, recall (with the misses split into rejected and not retrieved) and
+    /// the criteria.
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         let pct =
             |x: Option<f64>| x.map_or_else(|| "n/a".to_owned(), |x| format!("{:.0} %", 100.0 * x));
@@ -84,24 +90,36 @@ impl std::fmt::Display for LoopEvaluation {
         write!(
             f,
             "loops vs ground truth: precision {} ({} of {} accepted correct), recall {} ({} of {} \
-             revisited keyframes closed; same place: within {} m and {} deg, at least {} frames \
-             apart)",
+             revisited keyframes closed",
             pct(self.precision),
             self.correct,
             self.accepted,
             pct(self.recall),
             self.revisits_closed,
             self.revisits,
-            c.max_distance_m,
-            c.max_angle_deg,
-            c.min_frame_gap
+        )?;
+        let missed = self.revisits - self.revisits_closed;
+        if missed > 0 {
+            write!(
+                f,
+                "; of the {missed} missed, {} rejected by verification, {} not retrieved",
+                self.revisits_rejected,
+                missed - self.revisits_rejected
+            )?;
+        }
+        write!(
+            f,
+            "; same place: within {} m and {} deg, at least {} frames apart)",
+            c.max_distance_m, c.max_angle_deg, c.min_frame_gap
         )
     }
 }
 
 /// Precision of the accepted `loops` (`(query, matched)` frame indices) and recall over the true
 /// revisits among `keyframes` (frame indices, in order), against the ground truth `gt`
-/// (`world_from_cam` of every frame), by `criteria` (see the module docs).
+/// (`world_from_cam` of every frame), by `criteria`; `rejected` are the candidates that
+/// verification rejected (`(query, matched)`), which split the missed revisits (see the module
+/// docs).
 ///
 /// # Errors
 /// [`EvalError::Mismatch`] if a keyframe or loop frame index is outside `gt`.
@@ -109,6 +127,7 @@ pub fn evaluate_loops(
     gt: &[Se3],
     keyframes: &[usize],
     loops: &[(usize, usize)],
+    rejected: &[(usize, usize)],
     criteria: &LoopCriteria,
 ) -> Result<LoopEvaluation, EvalError> {
     let check = |what: &str, i: usize| {
@@ -128,6 +147,10 @@ pub fn evaluate_loops(
         check("loop query", q)?;
         check("loop match", m)?;
     }
+    for &(q, m) in rejected {
+        check("rejected query", q)?;
+        check("rejected match", m)?;
+    }
     let mut correct = 0;
     let mut wrong = Vec::new();
     for &(q, m) in loops {
@@ -139,17 +162,22 @@ pub fn evaluate_loops(
     }
     let mut revisits = 0;
     let mut revisits_closed = 0;
+    let mut revisits_rejected = 0;
+    let closes = |pairs: &[(usize, usize)], q: usize| {
+        pairs
+            .iter()
+            .any(|&(pq, pm)| pq == q && criteria.same_place(gt, pq, pm))
+    };
     for (i, &q) in keyframes.iter().enumerate() {
         if keyframes[..i]
             .iter()
             .any(|&m| criteria.same_place(gt, q, m))
         {
             revisits += 1;
-            if loops
-                .iter()
-                .any(|&(lq, lm)| lq == q && criteria.same_place(gt, lq, lm))
-            {
+            if closes(loops, q) {
                 revisits_closed += 1;
+            } else if closes(rejected, q) {
+                revisits_rejected += 1;
             }
         }
     }
@@ -162,6 +190,7 @@ pub fn evaluate_loops(
         revisits,
         revisits_closed,
         recall: ratio(revisits_closed, revisits),
+        revisits_rejected,
         wrong,
     })
 }
@@ -207,7 +236,9 @@ mod tests {
         // Frame 33 (x 6) vs 6 (x 6): correct. 36 (x 3) vs 0 (x 0): correct (3 m). 21 (x 18, facing
         // back) vs 18 (x 18): wrong (angle, gap). 39 (x 0) vs 27 (x 12): wrong (distance).
         let loops = [(33, 6), (36, 0), (21, 18), (39, 27)];
-        let e = evaluate_loops(&gt, &keyframes, &loops, &criteria()).unwrap();
+        // Rejected candidates: 30 (x 9) vs 9 (x 9) is the same place, 39 (x 0) vs 27 (x 12) not.
+        let rejected = [(30, 9), (39, 27)];
+        let e = evaluate_loops(&gt, &keyframes, &loops, &rejected, &criteria()).unwrap();
         assert_eq!((e.accepted, e.correct), (4, 2));
         assert_eq!(e.precision, Some(0.5));
         assert_eq!(e.wrong, vec![(21, 18), (39, 27)]);
@@ -216,9 +247,13 @@ mod tests {
         assert_eq!(e.revisits, 4);
         assert_eq!(e.revisits_closed, 2);
         assert_eq!(e.recall, Some(0.5));
+        // Of the missed 30 and 39, verification rejected a right candidate of 30 only.
+        assert_eq!(e.revisits_rejected, 1);
         assert!(
             e.to_string().starts_with(
-                "loops vs ground truth: precision 50 % (2 of 4 accepted correct), recall 50 % (2 of 4"
+                "loops vs ground truth: precision 50 % (2 of 4 accepted correct), recall 50 % (2 of 4 \
+                 revisited keyframes closed; of the 2 missed, 1 rejected by verification, 1 not \
+                 retrieved;"
             ),
             "{e}"
         );
@@ -227,7 +262,7 @@ mod tests {
     #[test]
     fn nothing_accepted_has_no_precision_and_no_revisit_has_no_recall() {
         let gt: Vec<Se3> = (0..50).map(|i| cam(i as f64 * 2.0, 0.0)).collect();
-        let e = evaluate_loops(&gt, &[0, 10, 20, 30, 40], &[], &criteria()).unwrap();
+        let e = evaluate_loops(&gt, &[0, 10, 20, 30, 40], &[], &[], &criteria()).unwrap();
         assert_eq!(e.precision, None);
         assert_eq!(e.recall, None);
         assert_eq!(e.revisits, 0);
@@ -237,7 +272,7 @@ mod tests {
     #[test]
     fn a_frame_beyond_the_ground_truth_is_an_error() {
         let gt = out_and_back();
-        let e = evaluate_loops(&gt, &[0, 5], &[(40, 0)], &criteria()).unwrap_err();
+        let e = evaluate_loops(&gt, &[0, 5], &[(40, 0)], &[], &criteria()).unwrap_err();
         assert!(e.to_string().contains("frame 40"), "{e}");
     }
 }

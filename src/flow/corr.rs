@@ -384,39 +384,14 @@ mod tests {
             let obj = lookup_objective(f0.as_tensor(), f1.as_tensor(), &coords, &r);
             let grads = obj.backward().unwrap();
             for (name, var, other) in [("f0", &f0, &f1), ("f1", &f1, &f0)] {
-                let g = grads
-                    .get(var.as_tensor())
-                    .unwrap()
-                    .flatten_all()
-                    .unwrap()
-                    .to_vec1::<f64>()
-                    .unwrap();
-                let base = var
-                    .as_tensor()
-                    .flatten_all()
-                    .unwrap()
-                    .to_vec1::<f64>()
-                    .unwrap();
-                let eps = 1e-6;
-                let mut max_err = 0.0f64;
-                let mut max_g = 0.0f64;
-                for k in 0..base.len() {
-                    let eval = |d: f64| {
-                        let mut v = base.clone();
-                        v[k] += d;
-                        let t = Tensor::from_vec(v, (1, c, h, w), &dev).unwrap();
-                        let o = if name == "f0" {
-                            lookup_objective(&t, other.as_tensor(), &coords, &r)
-                        } else {
-                            lookup_objective(other.as_tensor(), &t, &coords, &r)
-                        };
-                        o.to_scalar::<f64>().unwrap()
+                let rel = crate::flow::grad_check::max_relative_error(var, &grads, 1, |t| {
+                    let o = if name == "f0" {
+                        lookup_objective(t, other.as_tensor(), &coords, &r)
+                    } else {
+                        lookup_objective(other.as_tensor(), t, &coords, &r)
                     };
-                    let fd = (eval(eps) - eval(-eps)) / (2.0 * eps);
-                    max_err = max_err.max((fd - g[k]).abs());
-                    max_g = max_g.max(fd.abs());
-                }
-                let rel = max_err / max_g.max(1e-12);
+                    o.to_scalar::<f64>().unwrap()
+                });
                 assert!(rel < 1e-6, "{h}x{w} d/d{name}: relative error {rel:.3e}");
             }
         }

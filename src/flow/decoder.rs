@@ -487,40 +487,15 @@ mod tests {
             .backward()
             .unwrap();
         for (is_flow, var) in [(true, &flow), (false, &mask)] {
-            let g = grads
-                .get(var.as_tensor())
-                .unwrap()
-                .flatten_all()
-                .unwrap()
-                .to_vec1::<f64>()
-                .unwrap();
-            let base = var
-                .as_tensor()
-                .flatten_all()
-                .unwrap()
-                .to_vec1::<f64>()
-                .unwrap();
-            let shape = var.as_tensor().shape().clone();
-            let eps = 1e-6;
-            let (mut max_err, mut max_g) = (0.0f64, 0.0f64);
             // Every flow entry; every 7th mask logit (576 x 6 of them).
-            let step = if is_flow { 1 } else { 7 };
-            for k in (0..base.len()).step_by(step) {
-                let at = |d: f64| {
-                    let mut v = base.clone();
-                    v[k] += d;
-                    let t = Tensor::from_vec(v, &shape, &dev).unwrap();
-                    if is_flow {
-                        obj(&t, mask.as_tensor())
-                    } else {
-                        obj(flow.as_tensor(), &t)
-                    }
-                };
-                let fd = (at(eps) - at(-eps)) / (2.0 * eps);
-                max_err = max_err.max((fd - g[k]).abs());
-                max_g = max_g.max(fd.abs());
-            }
-            let rel = max_err / max_g.max(1e-12);
+            let stride = if is_flow { 1 } else { 7 };
+            let rel = crate::flow::grad_check::max_relative_error(var, &grads, stride, |t| {
+                if is_flow {
+                    obj(t, mask.as_tensor())
+                } else {
+                    obj(flow.as_tensor(), t)
+                }
+            });
             assert!(rel < 1e-6, "flow={is_flow}: relative error {rel:.3e}");
         }
     }

@@ -33,6 +33,8 @@ mod corr;
 mod cost;
 mod decoder;
 mod encoder;
+#[cfg(test)]
+mod grad_check;
 mod kernels;
 mod loss;
 mod model;

@@ -89,20 +89,32 @@ impl std::str::FromStr for OdometryKind {
 /// Which place descriptor proposes loop closures. All kinds share the descriptor database, the
 /// gating and the ORB + 5-point + Sim(3) verification of
 /// [`crate::place_recognition::DescriptorLoopCloser`]; they differ in the retrieval descriptor.
-#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
 pub enum LoopClosureKind {
     /// No loop closure: odometry only.
     None,
-    /// The raw-thumbnail descriptor (no weights needed).
-    #[default]
+    /// The raw-thumbnail descriptor (no weights needed; the default without the `learned`
+    /// feature).
     Raw,
     /// The distilled ASHT-KD student (paper B) of the shipped `weights/vpr/student.safetensors`
-    /// (needs the `learned` feature).
+    /// (compiled in; needs the `learned` feature, and is the default with it).
     Student,
     /// The triple head's MixVPR descriptor of the embedded `tiny` network (paper A; needs the
     /// `learned` feature). It runs its own backbone pass on each keyframe.
     Triple,
+}
+
+impl Default for LoopClosureKind {
+    /// [`LoopClosureKind::Student`] with the `learned` feature, [`LoopClosureKind::Raw`]
+    /// without.
+    fn default() -> Self {
+        if cfg!(feature = "learned") {
+            Self::Student
+        } else {
+            Self::Raw
+        }
+    }
 }
 
 impl std::str::FromStr for LoopClosureKind {

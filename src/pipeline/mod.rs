@@ -29,6 +29,7 @@ use crate::input::Frame;
 use crate::odometry::{GeometricOdometry, Odometry, OdometryError, OdometryEstimate};
 use crate::place_recognition::{
     DescriptorLoopCloser, KeyframeInfo, LoopCloser, LoopCloserParams, LoopClosure, PlaceError,
+    RejectedCandidate,
 };
 use std::time::Instant;
 
@@ -145,6 +146,8 @@ pub struct FrameOutput {
     pub is_keyframe: bool,
     /// Loop closures accepted at this frame.
     pub loop_closures: Vec<LoopClosure>,
+    /// Retrieval candidates of this keyframe that verification rejected, with the reasons.
+    pub rejected_candidates: Vec<RejectedCandidate>,
     /// True if the pose graph was re-optimised at this frame (earlier poses changed).
     pub graph_updated: bool,
     /// The odometry estimate, if any.
@@ -193,6 +196,8 @@ pub struct SlamResult {
     pub edges: Vec<GraphEdge>,
     /// Accepted loop closures, in the order they were found.
     pub loop_closures: Vec<LoopClosure>,
+    /// Retrieval candidates that verification rejected, in the order they were tried.
+    pub rejected_candidates: Vec<RejectedCandidate>,
     /// Edges rejected by the last optimisation.
     pub rejected_edges: Vec<usize>,
     /// Frames after the first at which the odometry measured no translation
@@ -221,6 +226,30 @@ impl SlamResult {
                 }
             )
         })
+    }
+
+    /// How many retrieval candidates verification rejected, per stage ("verification rejected
+    /// 37 candidates: matches 20, essential 10, points 7"); `None` when it rejected none.
+    pub fn rejection_summary(&self) -> Option<String> {
+        let all = &self.rejected_candidates;
+        if all.is_empty() {
+            return None;
+        }
+        let stages = ["matches", "essential", "points", "rotation"].map(|stage| {
+            let n = all.iter().filter(|c| c.reason.stage() == stage).count();
+            (stage, n)
+        });
+        let parts: Vec<String> = stages
+            .iter()
+            .filter(|(_, n)| *n > 0)
+            .map(|(stage, n)| format!("{stage} {n}"))
+            .collect();
+        let n = all.len();
+        Some(format!(
+            "verification rejected {n} candidate{}: {}",
+            if n == 1 { "" } else { "s" },
+            parts.join(", ")
+        ))
     }
 }
 
@@ -336,6 +365,7 @@ impl SlamBuilder {
             keyframes: Vec::new(),
             edges: Vec::new(),
             loops: Vec::new(),
+            rejected_candidates: Vec::new(),
             rejected: Vec::new(),
             parallax_since_keyframe: 0.0,
             reference: None,
@@ -354,6 +384,7 @@ pub struct Slam {
     keyframes: Vec<KeyframeRecord>,
     edges: Vec<GraphEdge>,
     loops: Vec<LoopClosure>,
+    rejected_candidates: Vec<RejectedCandidate>,
     rejected: Vec<usize>,
     /// Parallax accumulated since the last keyframe, pixels.
     parallax_since_keyframe: f64,
@@ -472,14 +503,16 @@ impl Slam {
             self.keyframes.len(),
             self.edges.len(),
             self.loops.len(),
+            self.rejected_candidates.len(),
             self.parallax_since_keyframe,
         );
         let result = self.process_inner(frame);
         if result.is_err() {
-            let (keyframes, edges, loops, parallax) = checkpoint;
+            let (keyframes, edges, loops, rejected_candidates, parallax) = checkpoint;
             self.keyframes.truncate(keyframes);
             self.edges.truncate(edges);
             self.loops.truncate(loops);
+            self.rejected_candidates.truncate(rejected_candidates);
             self.parallax_since_keyframe = parallax;
             // `self.reference` is deliberately kept: it mirrors the odometry backend, which has
             // already moved on to this frame.
@@ -520,6 +553,7 @@ impl Slam {
         self.parallax_since_keyframe = if make_keyframe { 0.0 } else { parallax_since };
 
         let mut loop_closures = Vec::new();
+        let mut rejected_candidates = Vec::new();
         let mut graph_updated = false;
         if make_keyframe {
             self.add_keyframe(frame, odom_pose);
@@ -537,6 +571,7 @@ impl Slam {
                     local_scale: self.keyframes[kf_id].world_from_kf.scale,
                 };
                 loop_closures = lc.process_keyframe(&info, frame)?;
+                rejected_candidates = lc.take_rejected();
                 timings.place_ms = ms_since(t1);
             }
             // A loop to a frame that is not a keyframe of the graph (one a failed frame left
@@ -544,6 +579,9 @@ impl Slam {
             loop_closures.retain(|l| {
                 self.keyframe_id(l.matched).is_some() && self.keyframe_id(l.query).is_some()
             });
+            rejected_candidates.retain(|c| self.keyframe_id(c.matched).is_some());
+            self.rejected_candidates
+                .extend(rejected_candidates.iter().cloned());
             if !loop_closures.is_empty() {
                 for l in &loop_closures {
                     let (Some(from), Some(to)) =
@@ -590,6 +628,7 @@ impl Slam {
             ground_truth: frame.world_from_cam,
             is_keyframe: make_keyframe,
             loop_closures,
+            rejected_candidates,
             graph_updated,
             odometry: est,
             timings,
@@ -683,6 +722,7 @@ impl Slam {
             keyframe_poses: self.keyframes.iter().map(|k| k.world_from_kf).collect(),
             edges: std::mem::take(&mut self.edges),
             loop_closures: std::mem::take(&mut self.loops),
+            rejected_candidates: std::mem::take(&mut self.rejected_candidates),
             rejected_edges: std::mem::take(&mut self.rejected),
             odometry_held: self.frames.iter().filter(|f| f.held).count(),
         };
@@ -828,7 +868,18 @@ pub fn evaluate_run(r: &SlamResult) -> Result<Option<RunEvaluation>, crate::eval
         .iter()
         .map(|l| Ok((position(l.query)?, position(l.matched)?)))
         .collect::<Result<Vec<_>, EvalError>>()?;
-    let loops = evaluate_loops(gt.poses(), &keyframes, &loops, &LoopCriteria::default())?;
+    let rejected = r
+        .rejected_candidates
+        .iter()
+        .map(|c| Ok((position(c.query)?, position(c.matched)?)))
+        .collect::<Result<Vec<_>, EvalError>>()?;
+    let loops = evaluate_loops(
+        gt.poses(),
+        &keyframes,
+        &loops,
+        &rejected,
+        &LoopCriteria::default(),
+    )?;
     Ok(Some(RunEvaluation {
         alignment,
         sim3_failure,

@@ -11,7 +11,7 @@
 use super::verify::{KeyframeFeatures, Rejection, VerifyParams, verify_pair};
 use super::{
     Describer, DescriptorDatabase, EntryMeta, KeyframeInfo, LoopCloser, LoopClosure, PlaceError,
-    QueryOptions, RawDescriptor, SpatialGate, TemporalWindow,
+    QueryOptions, RawDescriptor, RejectedCandidate, SpatialGate, TemporalWindow,
 };
 use crate::geometry::Sim3;
 use crate::input::Frame;
@@ -79,6 +79,8 @@ pub struct DescriptorLoopCloser {
     /// `world_from_kf` of each keyframe when it was added.
     poses: Vec<Sim3>,
     stats: CloserStats,
+    /// Candidates the last keyframe rejected.
+    rejected: Vec<RejectedCandidate>,
     name: &'static str,
 }
 
@@ -89,7 +91,7 @@ impl DescriptorLoopCloser {
     }
 
     /// A closer with the distilled student of `weights` (`None`: the shipped
-    /// `weights/vpr/student.safetensors`).
+    /// `weights/vpr/student.safetensors`, compiled into the library).
     ///
     /// # Errors
     /// [`PlaceError`] if the weights cannot be loaded.
@@ -98,15 +100,12 @@ impl DescriptorLoopCloser {
         weights: Option<&std::path::Path>,
         params: LoopCloserParams,
     ) -> Result<Self, PlaceError> {
-        use super::learned::{LearnedDescriber, default_weights_dir};
-        let path = weights.map_or_else(
-            || default_weights_dir().join("student.safetensors"),
-            std::path::Path::to_path_buf,
-        );
-        Ok(Self::new(
-            Box::new(LearnedDescriber::load_student(&path)?),
-            params,
-        ))
+        use super::learned::LearnedDescriber;
+        let describer = match weights {
+            Some(path) => LearnedDescriber::load_student(path)?,
+            None => LearnedDescriber::shipped_student()?,
+        };
+        Ok(Self::new(Box::new(describer), params))
     }
 
     /// A closer with any descriptor.
@@ -125,6 +124,7 @@ impl DescriptorLoopCloser {
             features: Vec::new(),
             poses: Vec::new(),
             stats: CloserStats::default(),
+            rejected: Vec::new(),
             name,
         }
     }
@@ -202,6 +202,7 @@ impl LoopCloser for DescriptorLoopCloser {
             self.database.query(&descriptor, &opts)?
         };
         let mut loops = Vec::new();
+        let mut rejected = Vec::new();
         for c in candidates {
             if loops.len() >= p.max_loops_per_keyframe {
                 break;
@@ -222,10 +223,20 @@ impl LoopCloser for DescriptorLoopCloser {
                         inliers: v.inliers,
                     });
                 }
-                Err(Rejection::FewMatches(_)) => self.stats.rejected_matches += 1,
-                Err(Rejection::Essential(_)) => self.stats.rejected_essential += 1,
-                Err(Rejection::FewPoints(_)) => self.stats.rejected_points += 1,
-                Err(Rejection::RotationDisagreement(_)) => self.stats.rejected_rotation += 1,
+                Err(reason) => {
+                    *match reason {
+                        Rejection::FewMatches(_) => &mut self.stats.rejected_matches,
+                        Rejection::Essential(_) => &mut self.stats.rejected_essential,
+                        Rejection::FewPoints(_) => &mut self.stats.rejected_points,
+                        Rejection::RotationDisagreement(_) => &mut self.stats.rejected_rotation,
+                    } += 1;
+                    rejected.push(RejectedCandidate {
+                        query: frame.index,
+                        matched: m.frame_index,
+                        score: c.score,
+                        reason,
+                    });
+                }
             }
         }
         self.database.add(
@@ -239,8 +250,13 @@ impl LoopCloser for DescriptorLoopCloser {
         self.features.push(feats);
         self.poses.push(world_from_kf);
         self.stats.keyframes += 1;
+        self.rejected = rejected;
         loops.sort_by_key(|l| (l.matched, l.query));
         Ok(loops)
+    }
+
+    fn take_rejected(&mut self) -> Vec<RejectedCandidate> {
+        std::mem::take(&mut self.rejected)
     }
 
     /// The stored (unit) retrieval descriptor: the normalised thumbnail for the raw closer.

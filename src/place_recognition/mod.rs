@@ -163,6 +163,30 @@ pub struct LoopClosure {
     pub inliers: usize,
 }
 
+/// A retrieval candidate that geometric verification rejected.
+#[derive(Clone, Debug, PartialEq)]
+pub struct RejectedCandidate {
+    /// Frame index of the newer keyframe (the query).
+    pub query: usize,
+    /// Frame index of the older keyframe that retrieval proposed.
+    pub matched: usize,
+    /// Retrieval similarity (cosine) of the pair.
+    pub score: f32,
+    /// Why verification rejected it.
+    pub reason: Rejection,
+}
+
+impl std::fmt::Display for RejectedCandidate {
+    /// `frame 512 -> 31 (score 0.84): 12 ORB matches`.
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(
+            f,
+            "frame {} -> {} (score {:.2}): {}",
+            self.query, self.matched, self.score, self.reason
+        )
+    }
+}
+
 /// Proposes and verifies loop closures, one keyframe at a time.
 pub trait LoopCloser: Send {
     /// Short name for logs.
@@ -184,5 +208,12 @@ pub trait LoopCloser: Send {
     /// descriptor for it or does not expose descriptors (the default).
     fn descriptor(&self, _id: usize) -> Option<&[f32]> {
         None
+    }
+
+    /// The candidates that the last [`LoopCloser::process_keyframe`] call retrieved and
+    /// verification rejected, with the reasons; the call empties the list. Recognizers without
+    /// a separate verification stage report none (the default).
+    fn take_rejected(&mut self) -> Vec<RejectedCandidate> {
+        Vec::new()
     }
 }

@@ -27,13 +27,23 @@
 //!    on its inliers;
 //! 4. the loop is accepted if there are at least [`VerifyParams::min_sim3_inliers`] 3-D inliers
 //!    (and, for a free Sim(3), its rotation agrees with the 5-point one within
-//!    [`VerifyParams::max_rotation_disagreement_deg`]).
+//!    [`VerifyParams::max_rotation_disagreement_deg`]);
+//! 5. otherwise, with [`VerifyParams::matched_map_translation`] (the default), the translation
+//!    length comes from the matched keyframe's local map alone, as a PnP against that map with
+//!    the 5-point rotation and direction fixed: each 5-point inlier with a point in `m` and its
+//!    pixel in `q` gives a length, a 1-point RANSAC keeps the one under which at least
+//!    [`VerifyParams::min_sim3_inliers`] points reproject within
+//!    [`VerifyParams::reprojection_px`] in the query. The two keyframes' local maps then need
+//!    not share many points, which is what a revisit from a wide baseline (another lane, 5-10 m
+//!    to the side) lacks. The relative scale then comes from the few 5-point inliers with a
+//!    point in both maps (a 1-point fit of `s` alone, at least 5 agreeing), or is not measured
+//!    (`s = 1` with an information of `1e-8` times the edge's largest entry on it).
 //!
 //! The result is `matched_from_query = (R, t, s)`. Rotation and translation direction are as
 //! good as the 5-point fit (tenths of a degree on the synthetic city); translation length and
 //! relative scale come from two-view local maps and are much noisier, which the information
 //! matrix states: its translation and scale entries are the inverse variances propagated from the
-//! scatter of the 3-D residuals. When step 3 is impossible (too few points in either local map)
+//! scatter of the 3-D residuals. When steps 3 and 5 are impossible (too few local-map points)
 //! and [`VerifyParams::allow_rotation_only`] is set, the loop carries the 5-point rotation with an
 //! identity scale and a zero translation, and its information matrix says so: the rotation block
 //! is informative, the translation and scale entries are `1e-6`.
@@ -68,9 +78,10 @@ pub struct VerifyParams {
     pub essential_iterations: usize,
     /// Fewest 5-point inliers.
     pub min_inliers: usize,
-    /// Fewest 5-point inliers as a fraction of the smaller keypoint count of the pair. True
-    /// revisits of the synthetic city give 0.3-0.5, look-alike places (the same facades seen
-    /// across a block) 0.05-0.07.
+    /// Fewest 5-point inliers as a fraction of the smaller keypoint count of the pair. Measured
+    /// on the synthetic city (`run synth --json` lists every rejected candidate with it): true
+    /// revisits in the same lane give 0.3-0.5, the end of one lap (5-10 m beside the start)
+    /// 0.086-0.117, look-alike places (the same facades seen across a block) 0.027-0.068.
     pub min_inlier_fraction: f64,
     /// Reprojection threshold of the 3-D/3-D stage (both images), pixels.
     pub reprojection_px: f64,
@@ -80,7 +91,11 @@ pub struct VerifyParams {
     pub min_sim3_inliers: usize,
     /// Largest angle between the 5-point and the Sim(3) rotations, degrees.
     pub max_rotation_disagreement_deg: f64,
-    /// Accept loops without a 3-D/3-D fit (rotation only, see the module docs).
+    /// When the 3-D/3-D stage fails, measure the translation length of the 5-point motion from
+    /// the matched keyframe's local map alone (2-D/3-D, see the module docs; the relative scale
+    /// is then measured only where enough points are in both maps).
+    pub matched_map_translation: bool,
+    /// Accept loops without a 3-D/3-D or 2-D/3-D fit (rotation only, see the module docs).
     pub allow_rotation_only: bool,
     /// Reject a pair whose 5-point fit fails even when the 3-D/3-D fit succeeds.
     pub require_essential: bool,
@@ -103,11 +118,12 @@ impl Default for VerifyParams {
             essential_threshold_px: 1.5,
             essential_iterations: 500,
             min_inliers: 30,
-            min_inlier_fraction: 0.15,
+            min_inlier_fraction: 0.08,
             reprojection_px: 4.0,
             sim3_iterations: 200,
             min_sim3_inliers: 15,
             max_rotation_disagreement_deg: 3.0,
+            matched_map_translation: true,
             allow_rotation_only: false,
             require_essential: true,
             min_parallax_deg: 1.0,
@@ -139,10 +155,38 @@ pub enum Rejection {
     FewMatches(usize),
     /// The 5-point stage failed or had too few inliers.
     Essential(String),
-    /// Too few 3-D/3-D pairs or inliers.
+    /// Too few 3-D/3-D pairs or inliers, and too few 2-D/3-D inliers against the matched map
+    /// when that stage ran: the larger of the two counts.
     FewPoints(usize),
     /// Sim(3) and 5-point rotations disagree (degrees).
     RotationDisagreement(f64),
+}
+
+impl Rejection {
+    /// The stage that rejected the pair: `matches`, `essential`, `points` or `rotation`.
+    pub fn stage(&self) -> &'static str {
+        match self {
+            Self::FewMatches(_) => "matches",
+            Self::Essential(_) => "essential",
+            Self::FewPoints(_) => "points",
+            Self::RotationDisagreement(_) => "rotation",
+        }
+    }
+}
+
+impl std::fmt::Display for Rejection {
+    /// What failed, in a few words ("12 ORB matches", "5-point: 18 inliers (0.041 of the
+    /// keypoints)").
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            Self::FewMatches(n) => write!(f, "{n} ORB matches"),
+            Self::Essential(why) => write!(f, "5-point: {why}"),
+            Self::FewPoints(n) => write!(f, "{n} local-map point inliers"),
+            Self::RotationDisagreement(deg) => {
+                write!(f, "Sim(3) and 5-point rotations {deg:.1} deg apart")
+            }
+        }
+    }
 }
 
 /// A verified relative pose.
@@ -156,7 +200,9 @@ pub struct Verified {
     pub inliers: usize,
     /// 3-D/3-D inliers (0 for a rotation-only loop).
     pub sim3_inliers: usize,
-    /// True if translation and scale were measured.
+    /// True if the translation length was measured (3-D/3-D or 2-D/3-D stage).
+    pub translation_measured: bool,
+    /// True if translation and scale were measured (3-D/3-D stage).
     pub scale_measured: bool,
 }
 
@@ -460,6 +506,228 @@ fn sim3_inlier(
         && reprojection(kq, &in_q, p.uq[0], p.uq[1]).is_some_and(|e| e <= thr)
 }
 
+/// Stage 5 (see the [module docs](self)): the translation length `λ` of the 5-point motion
+/// `X_q = R X_m + λ t̂` from the matched keyframe's local map. Each 5-point inlier whose keypoint
+/// in `m` carries a point `X_m` gives `λ` by least squares over its two image equations in the
+/// query (normalised coordinates `x, y`: `(t̂_x - x t̂_z) λ = x P_z - P_x` and the same in `y`,
+/// `P = R X_m`); a 1-point RANSAC keeps the `λ` under which most points reproject within
+/// [`VerifyParams::reprojection_px`] in the query, refitted on its inliers. Accepted with at
+/// least [`VerifyParams::min_sim3_inliers`] inliers; the relative scale by [`relative_scale`]
+/// where enough points are in both maps, else not measured (`s = 1`, information
+/// [`UNMEASURED`] times the largest entry).
+///
+/// # Errors
+/// The number of inliers found when they are too few.
+fn translation_from_matched_map(
+    q: &KeyframeFeatures,
+    m: &KeyframeFeatures,
+    matches: &[(usize, usize)],
+    tv: &crate::odometry::TwoViewPose,
+    params: &VerifyParams,
+) -> Result<Verified, usize> {
+    let q_from_m = tv.cam2_from_cam1;
+    let (rot, dir) = (q_from_m.rotation, q_from_m.translation.normalize());
+    let k = &q.intrinsics;
+    // (P = R X_m, observed query pixel, equation rows (a, b) of a λ = b).
+    let obs: Vec<(Vec3, [f64; 2], [[f64; 2]; 2])> = matches
+        .iter()
+        .zip(&tv.inliers)
+        .filter(|(_, inlier)| **inlier)
+        .filter_map(|(&(i, j), _)| {
+            let p = rot * to_f64(&m.points[i]?);
+            let u = [f64::from(q.keypoints[j][0]), f64::from(q.keypoints[j][1])];
+            let (x, y) = ((u[0] - k.cx) / k.fx, (u[1] - k.cy) / k.fy);
+            let rows = [
+                [dir.x - x * dir.z, x * p.z - p.x],
+                [dir.y - y * dir.z, y * p.z - p.y],
+            ];
+            Some((p, u, rows))
+        })
+        .collect();
+    let thr = params.reprojection_px;
+    let inliers_of = |lambda: f64| -> Vec<bool> {
+        obs.iter()
+            .map(|(p, u, _)| {
+                reprojection(k, &(p + dir * lambda), u[0], u[1]).is_some_and(|e| e <= thr)
+            })
+            .collect()
+    };
+    let fit = |mask: &[bool]| -> Option<f64> {
+        let (mut aa, mut ab) = (0.0, 0.0);
+        for ((_, _, rows), _) in obs.iter().zip(mask).filter(|(_, m)| **m) {
+            for [a, b] in rows {
+                aa += a * a;
+                ab += a * b;
+            }
+        }
+        let lambda = ab / aa;
+        (aa > 1e-12 && lambda.is_finite() && lambda > 0.0).then_some(lambda)
+    };
+    // Hypotheses: the λ of single points (at most 200, evenly spread over the observations).
+    let stride = obs.len().div_ceil(200).max(1);
+    let hypotheses = obs.iter().step_by(stride).filter_map(|(_, _, rows)| {
+        let (aa, ab) = rows
+            .iter()
+            .fold((0.0, 0.0), |(aa, ab), [a, b]| (aa + a * a, ab + a * b));
+        // A point on the line of the translation has no length information.
+        let lambda = ab / aa;
+        (aa >= 1e-6 && lambda.is_finite() && lambda > 0.0).then_some(lambda)
+    });
+    let Some((lambda, mask, n)) = ransac_1d(hypotheses, inliers_of, fit) else {
+        return Err(0);
+    };
+    if n < params.min_sim3_inliers {
+        return Err(n);
+    }
+    // Information: var(λ) from the residuals of the inliers' equations; rotation from the pixel
+    // noise over the 5-point inliers, as in the 3-D/3-D stage; the scale below.
+    let (mut aa, mut rr) = (0.0, 0.0);
+    for ((_, _, rows), _) in obs.iter().zip(&mask).filter(|(_, m)| **m) {
+        for [a, b] in rows {
+            aa += a * a;
+            rr += (a * lambda - b).powi(2);
+        }
+    }
+    // Floors: 0.1 % of the length and of the scale (exact synthetic pixels give residuals near
+    // zero, and the graph needs a bounded condition number).
+    let var_lambda =
+        (rr / (2.0 * n as f64 - 1.0).max(1.0) / aa.max(1e-300)).max((1e-3 * lambda).powi(2));
+    let five_point = tv.inlier_count();
+    let f = 0.5 * (k.fx + k.fy);
+    let rot_info = five_point as f64 * f * f * 1e-2;
+    let trans_info = 1.0 / var_lambda.max(1e-12);
+    let mut info = Mat7::zeros();
+    for i in 0..3 {
+        info[(i, i)] = trans_info;
+        info[(i + 3, i + 3)] = rot_info;
+    }
+    let m_from_q = Se3::new(rot, dir * lambda).inverse();
+    // The 5-point inliers with a point in both maps give the relative scale when enough of
+    // them agree (too few for the 3-D/3-D stage's free fit, but here only `s` is unknown).
+    let both: Vec<Pair3> = matches
+        .iter()
+        .zip(&tv.inliers)
+        .filter(|(_, inlier)| **inlier)
+        .filter_map(|(&(i, j), _)| {
+            Some(Pair3 {
+                xq: to_f64(&q.points[j]?),
+                xm: to_f64(&m.points[i]?),
+                uq: [f64::from(q.keypoints[j][0]), f64::from(q.keypoints[j][1])],
+                um: [f64::from(m.keypoints[i][0]), f64::from(m.keypoints[i][1])],
+            })
+        })
+        .collect();
+    let (scale, scale_measured) = match relative_scale(&m_from_q, &both, q, m, thr) {
+        Some((s, var_s)) => {
+            info[(6, 6)] = s * s / var_s.max((1e-3 * s).powi(2));
+            (s, true)
+        }
+        None => {
+            // Not measured: negligible against the other entries (and against the odometry
+            // edges' scale information), yet a condition number the solver accepts.
+            info[(6, 6)] = UNMEASURED * trans_info.max(rot_info);
+            (1.0, false)
+        }
+    };
+    Ok(Verified {
+        matched_from_query: Sim3::new(m_from_q.rotation, m_from_q.translation, scale),
+        information: info,
+        inliers: five_point,
+        sim3_inliers: n,
+        translation_measured: true,
+        scale_measured,
+    })
+}
+
+/// Information of an unmeasured entry of a 2-D/3-D loop edge, relative to its largest entry.
+const UNMEASURED: f64 = 1e-8;
+
+/// Fewest agreeing pairs for [`relative_scale`].
+const MIN_SCALE_PAIRS: usize = 5;
+
+/// The scale `s` of `X_m = s R X_q + t` with the rotation and translation of `m_from_q` fixed:
+/// one `s` per pair, a 1-point RANSAC under the both-image reprojection test `thr`, refitted by
+/// least squares on its inliers; `(s, var(s))`, or `None` with fewer than [`MIN_SCALE_PAIRS`]
+/// inliers.
+fn relative_scale(
+    m_from_q: &Se3,
+    pairs: &[Pair3],
+    q: &KeyframeFeatures,
+    m: &KeyframeFeatures,
+    thr: f64,
+) -> Option<(f64, f64)> {
+    let (rot, t) = (m_from_q.rotation, m_from_q.translation);
+    let model = |s: f64| Sim3::new(rot, t, s);
+    let inliers_of = |s: f64| -> Vec<bool> {
+        let (fwd, inv) = (model(s), model(s).inverse());
+        pairs
+            .iter()
+            .map(|p| sim3_inlier(&fwd, &inv, p, &q.intrinsics, &m.intrinsics, thr))
+            .collect()
+    };
+    let fit = |mask: &[bool]| -> Option<f64> {
+        let (mut aa, mut ab) = (0.0, 0.0);
+        for (p, _) in pairs.iter().zip(mask).filter(|(_, b)| **b) {
+            let a = rot * p.xq;
+            aa += a.dot(&a);
+            ab += a.dot(&(p.xm - t));
+        }
+        let s = ab / aa;
+        (aa > 1e-12 && s.is_finite() && s > 0.0).then_some(s)
+    };
+    let hypotheses = pairs.iter().filter_map(|p| fit_one(&rot, &t, p));
+    let (s, mask, n) = ransac_1d(hypotheses, inliers_of, fit)?;
+    if n < MIN_SCALE_PAIRS {
+        return None;
+    }
+    let (mut aa, mut rr) = (0.0, 0.0);
+    for (p, _) in pairs.iter().zip(&mask).filter(|(_, b)| **b) {
+        let a = rot * p.xq;
+        aa += a.dot(&a);
+        rr += (a * s + t - p.xm).norm_squared();
+    }
+    let var_s = rr / (3.0 * n as f64 - 1.0) / aa.max(1e-300);
+    Some((s, var_s))
+}
+
+/// A RANSAC over one parameter: of the `hypotheses`, the one with the most inliers by
+/// `inliers_of`, then up to two least-squares refits by `fit` on its inliers, each kept while the
+/// inlier count does not drop. `(parameter, inlier mask, inlier count)`; `None` without a
+/// hypothesis.
+fn ransac_1d(
+    hypotheses: impl Iterator<Item = f64>,
+    inliers_of: impl Fn(f64) -> Vec<bool>,
+    fit: impl Fn(&[bool]) -> Option<f64>,
+) -> Option<(f64, Vec<bool>, usize)> {
+    let count = |mask: &[bool]| mask.iter().filter(|&&b| b).count();
+    let mut best: Option<(f64, Vec<bool>, usize)> = None;
+    for x in hypotheses {
+        let mask = inliers_of(x);
+        let n = count(&mask);
+        if best.as_ref().is_none_or(|(_, _, bn)| n > *bn) {
+            best = Some((x, mask, n));
+        }
+    }
+    let (mut x, mut mask, mut n) = best?;
+    for _ in 0..2 {
+        let Some(refit) = fit(&mask) else { break };
+        let new_mask = inliers_of(refit);
+        let new_n = count(&new_mask);
+        if new_n < n {
+            break;
+        }
+        (x, mask, n) = (refit, new_mask, new_n);
+    }
+    Some((x, mask, n))
+}
+
+/// The scale of one pair (see [`relative_scale`]); `None` unless positive and finite.
+fn fit_one(rot: &Quat, t: &Vec3, p: &Pair3) -> Option<f64> {
+    let a = rot * p.xq;
+    let s = a.dot(&(p.xm - t)) / a.dot(&a);
+    (s.is_finite() && s > 0.0).then_some(s)
+}
+
 /// Verifies the pair (query `q`, matched `m`) as described in the [module docs](self).
 ///
 /// # Errors
@@ -501,12 +769,15 @@ pub fn verify_pair(
                 seed,
             },
         )
-        .map_err(|e| e.to_string())
+        .map_err(|e| format!("{e} ({} matches)", matches.len()))
         .and_then(|tv| {
             let n = tv.inlier_count();
             let fraction = n as f64 / q.len().min(m.len()).max(1) as f64;
             if n < params.min_inliers || fraction < params.min_inlier_fraction {
-                Err(format!("{n} inliers ({fraction:.3} of the keypoints)"))
+                Err(format!(
+                    "{n} inliers of {} matches ({fraction:.3} of the keypoints)",
+                    matches.len()
+                ))
             } else {
                 Ok(tv)
             }
@@ -570,11 +841,29 @@ pub fn verify_pair(
             information: info,
             inliers,
             sim3_inliers: 0,
+            translation_measured: false,
             scale_measured: false,
         })
     };
+    // The fallback of a failed 3-D/3-D stage: the translation length from the matched
+    // keyframe's map (2-D/3-D), else rotation only (when allowed), else the rejection.
+    let fallback = |why: Rejection| -> Result<Verified, Rejection> {
+        let (Ok(tv), true) = (&two_view, params.matched_map_translation) else {
+            return rotation_only(why);
+        };
+        match translation_from_matched_map(q, m, &matches, tv, params) {
+            Ok(v) => Ok(v),
+            Err(n) => {
+                let best = match why {
+                    Rejection::FewPoints(k) => Rejection::FewPoints(k.max(n)),
+                    other => other,
+                };
+                rotation_only(best)
+            }
+        }
+    };
     if pairs.len() < params.min_sim3_inliers.max(3) {
-        return rotation_only(Rejection::FewPoints(pairs.len()));
+        return fallback(Rejection::FewPoints(pairs.len()));
     }
 
     // 3-point RANSAC over the 3-D/3-D pairs.
@@ -624,7 +913,7 @@ pub fn verify_pair(
         }
     }
     let Some((mut mask, mut n)) = best else {
-        return rotation_only(Rejection::FewPoints(0));
+        return fallback(Rejection::FewPoints(0));
     };
     // Refit on the inliers, twice (the inlier set may grow).
     let mut model = None;
@@ -646,10 +935,10 @@ pub fn verify_pair(
         n = new_n;
     }
     let Some(model) = model else {
-        return rotation_only(Rejection::FewPoints(n));
+        return fallback(Rejection::FewPoints(n));
     };
     if n < params.min_sim3_inliers {
-        return rotation_only(Rejection::FewPoints(n));
+        return fallback(Rejection::FewPoints(n));
     }
     // Rotation agreement with the 5-point fit, when there is one.
     if let Some((q_from_m_rot, _)) = five_point {
@@ -712,6 +1001,7 @@ pub fn verify_pair(
         information: info,
         inliers: if inliers > 0 { inliers } else { n },
         sim3_inliers: n,
+        translation_measured: true,
         scale_measured: true,
     })
 }

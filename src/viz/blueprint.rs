@@ -35,6 +35,9 @@ pub struct RunContents {
     /// At least one loop was accepted (loop edges, the loop-score plot and the event log); a
     /// streaming recording assumes so when there is a loop closer.
     pub loops: bool,
+    /// Verification rejected at least one retrieval candidate (the event log says why); a
+    /// streaming recording assumes so when there is a loop closer.
+    pub rejections: bool,
     /// Camera images are logged (the camera view).
     pub images: bool,
 }
@@ -334,9 +337,9 @@ pub fn review_layout(contents: &RunContents, bounds: Option<&SceneBounds>) -> La
     };
     let grid = Layout::Grid(plots.into_iter().map(view).collect(), columns);
     let mut bottom = vec![(grid, 0.66)];
-    if c.loops {
+    if c.loops || c.rejections {
         let events = ViewSpec::new(
-            "events: loops, graph optimisations",
+            "events: loops, rejections, graph optimisations",
             ViewClass::TextLog,
             paths::EVENTS,
             vec![paths::EVENTS],
@@ -540,6 +543,7 @@ mod tests {
             descriptors: true,
             loop_closer: true,
             loops: true,
+            rejections: true,
             images: true,
         }
     }

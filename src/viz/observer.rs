@@ -719,8 +719,9 @@ impl Observer for RerunObserver {
             self.contents.loop_closer = slam.has_loop_closer();
             self.contents.images = self.opts.images_every > 0;
             if self.streaming {
-                // Loops cannot be known in advance.
+                // Loops and rejections cannot be known in advance.
                 self.contents.loops = self.contents.loop_closer;
+                self.contents.rejections = self.contents.loop_closer;
             }
         }
         self.frame_indices.push(out.index);
@@ -824,6 +825,19 @@ impl Observer for RerunObserver {
                 l.query, l.matched, l.score, l.inliers, l.matched_from_query.scale
             ));
         }
+        if !out.rejected_candidates.is_empty() {
+            self.contents.rejections = true;
+            let why: Vec<String> = out
+                .rejected_candidates
+                .iter()
+                .map(ToString::to_string)
+                .collect();
+            self.log(
+                paths::EVENTS,
+                &rerun::TextLog::new(format!("candidates rejected: {}", why.join("; ")))
+                    .with_level(rerun::TextLogLevel::DEBUG),
+            );
+        }
         if !out.loop_closures.is_empty() || graph_changed {
             let (frames, poses): (Vec<usize>, Vec<Sim3>) =
                 slam.keyframe_poses().into_iter().unzip();
@@ -885,8 +899,9 @@ impl Observer for RerunObserver {
             self.log_similarity();
         }
         self.contents.loops |= !result.loop_closures.is_empty();
-        // With accepted loops (so with the event log): were they right?
-        if self.contents.loops
+        // With the event log (accepted loops or rejected candidates): were the loops right, and
+        // which revisits were missed?
+        if (self.contents.loops || self.contents.rejections)
             && let Ok(Some(ev)) = crate::pipeline::evaluate_run(result)
         {
             self.event(ev.loops.to_string());

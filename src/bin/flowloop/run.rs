@@ -42,9 +42,10 @@ pub struct Args {
     /// `tiny` network; `[learned]` in --config sets its input size, weights and pose source).
     #[arg(long)]
     odometry: Option<OdometryKind>,
-    /// Loop closure: the retrieval descriptor, `raw` (thumbnails, the default), `student` (the
-    /// distilled recognizer of weights/vpr/student.safetensors) or `triple` (the tiny network's
-    /// MixVPR head), each verified by ORB + 5-point + Sim(3); or `none`.
+    /// Loop closure: the retrieval descriptor, `student` (the distilled recognizer of
+    /// weights/vpr/student.safetensors, compiled in; the default), `raw` (thumbnails) or
+    /// `triple` (the tiny network's MixVPR head), each verified by ORB + 5-point + Sim(3); or
+    /// `none`.
     #[arg(long)]
     loop_closure: Option<LoopClosureKind>,
     /// KITTI camera (0-3).
@@ -402,6 +403,28 @@ pub fn run(a: Args) -> Result<()> {
             "keyframes": result.keyframes.len(),
             "loop_closures": result.loop_closures.len(),
             "rejected_edges": result.rejected_edges,
+            "loops": result
+                .loop_closures
+                .iter()
+                .map(|l| serde_json::json!({
+                    "query": l.query,
+                    "matched": l.matched,
+                    "score": l.score,
+                    "inliers": l.inliers,
+                    "scale": l.matched_from_query.scale,
+                }))
+                .collect::<Vec<_>>(),
+            "rejected_candidates": result
+                .rejected_candidates
+                .iter()
+                .map(|c| serde_json::json!({
+                    "query": c.query,
+                    "matched": c.matched,
+                    "score": c.score,
+                    "stage": c.reason.stage(),
+                    "reason": c.reason.to_string(),
+                }))
+                .collect::<Vec<_>>(),
             "odometry_held_frames": result.odometry_held,
             "seconds": seconds,
             "frames_per_second": n as f64 / seconds.max(1e-9),
@@ -451,6 +474,9 @@ pub fn run(a: Args) -> Result<()> {
             ),
             None if a.eval => println!("no ground truth to evaluate against"),
             None => {}
+        }
+        if let Some(summary) = result.rejection_summary() {
+            println!("{summary}");
         }
         if let Some(ev) = &evals {
             println!("{}", ev.loops);

@@ -40,6 +40,10 @@ use candle_nn::{VarBuilder, VarMap};
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 
+/// The shipped student (`weights/vpr/student.safetensors`, 0.4 MB), compiled into the library
+/// so that an installed binary needs no data files; [`LearnedDescriber::shipped_student`].
+pub static STUDENT_WEIGHTS: &[u8] = include_bytes!("../../../weights/vpr/student.safetensors");
+
 /// Default location of the shipped weights (in the source tree).
 pub fn default_weights_dir() -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("weights/vpr")
@@ -97,9 +101,20 @@ pub fn save_weights(
 /// if it is not a flowloop VPR weight file or a tensor is missing or mis-shaped.
 pub fn load_networks(path: &Path) -> Result<(VprNetConfig, Vec<(String, VprNet)>), PlaceError> {
     let bytes = std::fs::read(path).map_err(|e| crate::formats::FormatError::io(path, e))?;
-    let bad = |m: String| PlaceError::Network(format!("{}: {m}", path.display()));
+    networks_from_bytes(&bytes, &path.display().to_string())
+}
+
+/// [`load_networks`] of the bytes of a weight file; `origin` names them in errors.
+///
+/// # Errors
+/// [`PlaceError::Network`] naming `origin` as for [`load_networks`].
+pub fn networks_from_bytes(
+    bytes: &[u8],
+    origin: &str,
+) -> Result<(VprNetConfig, Vec<(String, VprNet)>), PlaceError> {
+    let bad = |m: String| PlaceError::Network(format!("{origin}: {m}"));
     let (_, meta) =
-        safetensors::SafeTensors::read_metadata(&bytes).map_err(|e| bad(e.to_string()))?;
+        safetensors::SafeTensors::read_metadata(bytes).map_err(|e| bad(e.to_string()))?;
     let md = meta
         .metadata()
         .as_ref()
@@ -117,7 +132,7 @@ pub fn load_networks(path: &Path) -> Result<(VprNetConfig, Vec<(String, VprNet)>
         .collect();
     let dev = Device::Cpu;
     let tensors =
-        candle_core::safetensors::load_buffer(&bytes, &dev).map_err(|e| bad(e.to_string()))?;
+        candle_core::safetensors::load_buffer(bytes, &dev).map_err(|e| bad(e.to_string()))?;
     let vb = VarBuilder::from_tensors(tensors, DType::F32, &dev);
     let nets = prefixes
         .into_iter()
@@ -156,12 +171,25 @@ impl LearnedDescriber {
     /// [`PlaceError`] if the file cannot be read or holds no network named `student`.
     pub fn load_student(path: &Path) -> Result<Self, PlaceError> {
         let (_, nets) = load_networks(path)?;
+        Self::student_of(nets, &path.display().to_string())
+    }
+
+    /// The shipped student ([`STUDENT_WEIGHTS`], compiled in).
+    ///
+    /// # Errors
+    /// [`PlaceError::Network`] if the embedded file is not a student weight file (a build from
+    /// a broken checkout).
+    pub fn shipped_student() -> Result<Self, PlaceError> {
+        let origin = "embedded weights/vpr/student.safetensors";
+        let (_, nets) = networks_from_bytes(STUDENT_WEIGHTS, origin)?;
+        Self::student_of(nets, origin)
+    }
+
+    fn student_of(nets: Vec<(String, VprNet)>, origin: &str) -> Result<Self, PlaceError> {
         nets.into_iter()
             .find(|(prefix, _)| prefix == "student")
             .map(|(_, net)| Self::new(net, "student"))
-            .ok_or_else(|| {
-                PlaceError::Network(format!("{}: no network named 'student'", path.display()))
-            })
+            .ok_or_else(|| PlaceError::Network(format!("{origin}: no network named 'student'")))
     }
 
     /// The network.
