@@ -5,6 +5,11 @@
 #
 #   benches/vo_vs_opencv.sh [FLOWLOOP_BINARY]
 #
+# SEEDS (default "0") lists the RANSAC seeds (`[geometric] seed`) flowloop runs with, one row
+# each: the monocular scale chain is sensitive to the 5-point inlier sets, so one seed is one
+# draw (on 07-video-0-499, seeds 0-3 gave t_rel from 7 % to 18 %); report the spread, e.g.
+# `SEEDS="0 1 2 3" benches/vo_vs_opencv.sh`. The OpenCV baseline runs once per sequence.
+#
 # Needs `pip install opencv-python-headless evo` (evo only for cross-checks) and the fixtures in
 # ../shared/data (FLOWLOOP_SHARED_DATA elsewhere).
 set -euo pipefail
@@ -16,26 +21,39 @@ if [ -z "$bin" ]; then
   bin="${CARGO_TARGET_DIR:-target}/release/flowloop"
 fi
 py="${FLOWLOOP_PYTHON:-python3}"
+seeds="${SEEDS:-0}"
 tmp="$(mktemp -d)"
 trap 'rm -rf "$tmp"' EXIT
-printf '%-18s %12s %12s %7s %10s %10s %9s %9s\n' sequence "flowloop f/s" "OpenCV f/s" ratio \
-  "ATE fl (m)" "ATE cv (m)" "t_rel fl" "t_rel cv"
+
+# field KEY FORMAT: KEY of the JSON object on stdin, printed with the %-FORMAT, or "-".
+field() {
+  "$py" -c 'import json,sys; print(sys.argv[2] % json.load(sys.stdin)[sys.argv[1]])' "$1" "$2" \
+    2> /dev/null || echo "-"
+}
+# (A failed evaluation, e.g. no 100 m segment for the KITTI metric, prints "-".)
+ate() { { "$bin" eval --gt "$1" --est "$2" --align sim3 --json 2> /dev/null || true; } | field rmse "%.3f"; }
+trel() {
+  { "$bin" eval --gt "$1" --est "$2" --metric kitti --align sim3 --json 2> /dev/null || true; } |
+    field t_rel_percent "%.2f%%"
+}
+
+row='%-16s %5s %12s %12s %7s %10s %10s %9s %9s\n'
+# shellcheck disable=SC2059
+printf "$row" sequence seed "flowloop f/s" "OpenCV f/s" ratio "ATE fl (m)" "ATE cv (m)" \
+  "t_rel fl" "t_rel cv"
 for seq in kitti/00-first100 kitti/07-video-0-499; do
   dir="$data/$seq"
-  fl_json="$("$bin" run kitti "$dir" --loop-closure none --out "$tmp/fl.txt" --json)"
-  cv_json="$("$py" benches/opencv_vo.py "$dir" "$tmp/cv.txt")"
-  fps() { "$py" -c 'import json,sys; print(f"{json.loads(sys.stdin.read())["frames_per_second"]:.1f}")'; }
-  fl_fps="$(fps <<< "$fl_json")"
-  cv_fps="$(fps <<< "$cv_json")"
-  ate() {
-    "$bin" eval --gt "$dir/poses.txt" --est "$1" --align sim3 --json 2>/dev/null |
-      "$py" -c 'import json,sys; d=json.load(sys.stdin); print(f"{d["rmse"]:.3f}")' 2>/dev/null || echo "-"
-  }
-  trel() {
-    "$bin" eval --gt "$dir/poses.txt" --est "$1" --metric kitti --align sim3 --json 2>/dev/null |
-      "$py" -c 'import json,sys; d=json.load(sys.stdin); print(f"{d["t_rel_percent"]:.2f}%")' 2>/dev/null || echo "-"
-  }
-  printf '%-18s %12s %12s %7s %10s %10s %9s %9s\n' "$(basename "$seq")" "$fl_fps" "$cv_fps" \
-    "$("$py" -c "print(f'{$fl_fps / $cv_fps:.2f}x')")" "$(ate "$tmp/fl.txt")" "$(ate "$tmp/cv.txt")" \
-    "$(trel "$tmp/fl.txt")" "$(trel "$tmp/cv.txt")"
+  gt="$dir/poses.txt"
+  cv_fps="$("$py" benches/opencv_vo.py "$dir" "$tmp/cv.txt" | field frames_per_second "%.1f")"
+  cv_ate="$(ate "$gt" "$tmp/cv.txt")"
+  cv_trel="$(trel "$gt" "$tmp/cv.txt")"
+  for seed in $seeds; do
+    printf '[geometric]\nseed = %d\n' "$seed" > "$tmp/seed.toml"
+    fl_fps="$("$bin" run kitti "$dir" --loop-closure none --config "$tmp/seed.toml" \
+      --out "$tmp/fl.txt" --json | field frames_per_second "%.1f")"
+    ratio="$("$py" -c "print('%.2fx' % ($fl_fps / $cv_fps))" 2> /dev/null || echo "-")"
+    # shellcheck disable=SC2059
+    printf "$row" "$(basename "$seq")" "$seed" "$fl_fps" "$cv_fps" "$ratio" \
+      "$(ate "$gt" "$tmp/fl.txt")" "$cv_ate" "$(trel "$gt" "$tmp/fl.txt")" "$cv_trel"
+  done
 done
