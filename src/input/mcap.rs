@@ -1736,6 +1736,14 @@ fn parsed(opcode: u8) -> bool {
 mod tests {
     use super::*;
 
+    /// `bytes` written to `name` in a new temporary folder (kept alive by the returned guard).
+    fn bag_file(name: &str, bytes: &[u8]) -> (tempfile::TempDir, std::path::PathBuf) {
+        let dir = tempfile::tempdir().unwrap_or_else(|e| panic!("{e}"));
+        let path = dir.path().join(name);
+        std::fs::write(&path, bytes).unwrap_or_else(|e| panic!("{e}"));
+        (dir, path)
+    }
+
     /// `fuzz/run.sh` (target `mcap`, minimised input kept here): the magic, then an attachment
     /// record (opcode 0x09) of 41 bytes whose body is too short for its own CRC. mcap 0.26's
     /// `parse_record` panics on it (`read.rs:176`); the source skips attachments unparsed.
@@ -1749,9 +1757,7 @@ mod tests {
             0x01, 0x00, 0x00, 0x00, 0x00, 0x00, 0x00, 0x00, 0x00, 0x00, 0x00, 0x00, 0x8f, 0xbe,
             0x42, 0x20, 0x7c, 0x20, 0x78,
         ];
-        let dir = tempfile::tempdir().unwrap_or_else(|e| panic!("{e}"));
-        let path = dir.path().join("attachment.mcap");
-        std::fs::write(&path, BAG).unwrap_or_else(|e| panic!("{e}"));
+        let (_dir, path) = bag_file("attachment.mcap", &BAG);
         // No image topic: an error naming the file, no panic.
         let e = McapSource::open(&path, None).err().map(|e| e.to_string());
         let e = e.unwrap_or_default();
@@ -1788,9 +1794,7 @@ mod tests {
             0x19, 0x19, 0xec, 0xb5, 0x00, 0x00, 0x24, 0x19, 0x56, 0x2f, 0x00, 0x00, 0x3a, 0x24,
             0x19, 0x56,
         ];
-        let dir = tempfile::tempdir().unwrap_or_else(|e| panic!("{e}"));
-        let path = dir.path().join("chunk.mcap");
-        std::fs::write(&path, BAG).unwrap_or_else(|e| panic!("{e}"));
+        let (_dir, path) = bag_file("chunk.mcap", &BAG);
         match McapSource::open(&path, None) {
             Ok(src) => {
                 for f in src.take(64) {
@@ -1823,9 +1827,7 @@ mod tests {
             0x00, 0x00, 0x00, 0x35, 0x00, 0x00, 0xfd, 0x02, 0x00, 0x00, 0x00, 0x00, 0x72, 0x89,
             0x4d, 0x43, 0x41, 0x50, 0x30, 0x0d, 0x0a,
         ];
-        let dir = tempfile::tempdir().unwrap_or_else(|e| panic!("{e}"));
-        let path = dir.path().join("summary.mcap");
-        std::fs::write(&path, BAG).unwrap_or_else(|e| panic!("{e}"));
+        let (_dir, path) = bag_file("summary.mcap", &BAG);
         assert!(read_summary(&path).is_none());
         if let Err(e) = McapSource::open(&path, None) {
             assert!(e.to_string().contains("summary.mcap"), "{e}");
