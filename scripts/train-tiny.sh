@@ -5,7 +5,8 @@
 #   scripts/train-tiny.sh PHASE STEPS [more `flowloop train` flags]
 #
 # PHASE
-#   a  flow only: FlyingChairs-style layered pairs (displacements x0.6), flow loss alone
+#   a  flow only: FlyingChairs-style layered pairs (displacements x0.6; rendered and
+#      photographic textures), flow loss alone
 #   b  flow on VO pairs too: valid pixels only (occluded / out of view dropped), ground truth
 #      beyond 64 px dropped, per-pair normalised loss; half layered pairs so A is not forgotten;
 #      starts from phase A's weights
@@ -48,22 +49,29 @@ out="$dir/phase-$phase.safetensors"
 
 common=(--preset tiny --steps "$steps" --out "$out" --device "$DEVICE" --threads "$threads"
   --seed 0 --log-every 20 --eval-every 500 --checkpoint-every 100)
+# Photographs that texture the layered pairs beside the rendered views (phase A from step
+# 7000 on): TartanAir's colour frames and KITTI 00's grey ones, at full and half size. Their
+# appearance is seen, never their motion; KITTI 07, the real drift benchmark, stays unseen.
+data="${FLOWLOOP_DATA:-../shared/data}"
+photos=(--layered-photos "$data/tartanair/sample-first60/image_left"
+  --layered-photos "$data/kitti/00-first100/image_0" --eval-flo "$data/flow/flyingchairs")
 case "$phase" in
   a)
     prev=""
     recipe=(--lr 6e-4 --warmup 300 --batch 0 --layered 4 --layered-scale 0.6 --layered-bank 512 --places 0
-      --loss-weights 1,0,0 --isolate-heads)
+      --loss-weights 1,0,0 --isolate-heads "${photos[@]}")
     ;;
   b)
     prev="$dir/phase-a.safetensors"
     recipe=(--lr 3e-4 --warmup 100 --batch 2 --layered 2 --layered-scale 0.6 --layered-bank 512 --max-flow 64
-      --normalised-flow-loss --places 0 --loss-weights 1,0,0 --isolate-heads --grayscale 0.3)
+      --normalised-flow-loss --places 0 --loss-weights 1,0,0 --isolate-heads --grayscale 0.3
+      "${photos[@]}")
     ;;
   c)
     prev="$dir/phase-b.safetensors"
     recipe=(--lr 3e-4 --warmup 100 --batch 4 --layered 1 --layered-scale 0.6 --layered-bank 512 --max-flow 64
       --normalised-flow-loss --places 4 --views 3 --loss-weights 1,1,1 --isolate-heads
-      --grayscale 0.3)
+      --grayscale 0.3 "${photos[@]}")
     ;;
   *)
     echo "unknown phase '$phase' (a, b or c)" >&2

@@ -711,3 +711,72 @@ fn isolated_heads_keep_the_flow_and_the_head_losses_apart() {
         "{moved:?}"
     );
 }
+
+#[test]
+fn flyingchairs_pairs_are_read_with_their_ground_truth() {
+    let pairs =
+        flowloop::heads::read_flow_pairs(&common::shared_data("flow/flyingchairs")).unwrap();
+    let names: Vec<&str> = pairs.iter().map(|(n, _)| n.as_str()).collect();
+    assert_eq!(names, ["0000000", "0000001"]);
+    // Mean |flow| of the two pairs as their SOURCE.txt states it: 6.05 and 4.51 px.
+    for ((_, p), want) in pairs.iter().zip([6.05, 4.51]) {
+        assert_eq!(p.img0.dimensions(), (512, 384));
+        assert_eq!(p.img1.dimensions(), (512, 384));
+        assert_eq!((p.flow.width, p.flow.height), (512, 384));
+        let mean = p
+            .flow
+            .data
+            .chunks_exact(2)
+            .map(|f| f64::from(f[0]).hypot(f64::from(f[1])))
+            .sum::<f64>()
+            / (512.0 * 384.0);
+        assert!((mean - want).abs() < 0.01, "mean |flow| {mean} vs {want}");
+    }
+}
+
+#[test]
+fn flow_pairs_of_different_sizes_are_an_error_naming_the_file() {
+    let dir = common::tempdir();
+    image::RgbImage::new(16, 8)
+        .save(dir.path().join("a-img0.png"))
+        .unwrap();
+    image::RgbImage::new(8, 8)
+        .save(dir.path().join("a-img1.png"))
+        .unwrap();
+    flowloop::formats::write_flo(&dir.path().join("a-gt.flo"), &FlowField::zeros(16, 8)).unwrap();
+    let e = flowloop::heads::read_flow_pairs(dir.path())
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("a-img1.png is 8x8"), "{e}");
+    std::fs::remove_file(dir.path().join("a-gt.flo")).unwrap();
+    std::fs::copy(dir.path().join("a-img0.png"), dir.path().join("a-img1.png")).unwrap();
+    let e = flowloop::heads::read_flow_pairs(dir.path())
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("a-gt.flo"), "{e}");
+}
+
+#[test]
+fn photo_bank_keeps_the_images_large_enough_at_full_and_half_size() {
+    let dir = common::tempdir();
+    image::GrayImage::from_pixel(400, 300, image::Luma([90]))
+        .save(dir.path().join("big.png"))
+        .unwrap();
+    image::RgbImage::new(100, 50)
+        .save(dir.path().join("small.png"))
+        .unwrap();
+    let bank = flowloop::heads::photo_bank(&[dir.path().to_path_buf()], 150, 120).unwrap();
+    let sizes: Vec<(u32, u32)> = bank.iter().map(|i| i.dimensions()).collect();
+    assert_eq!(sizes, [(200, 150), (400, 300)]);
+    // A grey photograph is grey in all three channels.
+    assert_eq!(bank[1].get_pixel(7, 7).0, [90, 90, 90]);
+    let e = flowloop::heads::photo_bank(&[dir.path().to_path_buf()], 500, 100)
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("no image is at least 500x100"), "{e}");
+    let missing = dir.path().join("missing");
+    let e = flowloop::heads::photo_bank(&[missing], 10, 10)
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("missing"), "{e}");
+}

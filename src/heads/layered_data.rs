@@ -22,6 +22,7 @@
 //! large (20 %), so the network sees the sub-pixel to tens-of-pixels range that real 1/8-scale
 //! lookups need.
 
+use crate::flow::FlowError;
 use crate::formats::FlowField;
 use crate::geometry::{Se3, Vec3, so3_exp};
 use crate::synth::{Condition, World, intrinsics_for, render};
@@ -242,6 +243,108 @@ pub fn texture_bank(
             random_view(world, &mut rng, w, h)
         })
         .collect()
+}
+
+/// The images of `dirs` (png, jpg, ppm, pgm, bmp; grey ones in all three channels) as
+/// textures of [`Textures::Bank`]: each image at full size and at half size, wherever that is
+/// at least `w x h`, in the order of the directories and of the file names.
+///
+/// Photographs give the layered pairs the texture statistics of real cameras (sensor noise,
+/// blur, JPEG and natural surfaces) that rendered views lack.
+///
+/// # Errors
+/// [`FlowError::Input`] naming the directory or file that cannot be listed or decoded, or a
+/// directory none of whose images is at least `w x h`.
+pub fn photo_bank(
+    dirs: &[std::path::PathBuf],
+    w: u32,
+    h: u32,
+) -> Result<Vec<image::RgbImage>, FlowError> {
+    let mut bank = Vec::new();
+    for dir in dirs {
+        let before = bank.len();
+        let files = crate::input::list_images(dir)
+            .map_err(|e| FlowError::Input(format!("layered photos: {e}")))?;
+        for f in files {
+            let img = crate::input::FrameImage::open(&f)
+                .map_err(|e| FlowError::Input(format!("layered photos: {e}")))?
+                .to_rgb();
+            let (iw, ih) = img.dimensions();
+            if iw / 2 >= w && ih / 2 >= h {
+                bank.push(image::imageops::resize(
+                    &img,
+                    iw / 2,
+                    ih / 2,
+                    image::imageops::FilterType::Triangle,
+                ));
+            }
+            if iw >= w && ih >= h {
+                bank.push(img);
+            }
+        }
+        if bank.len() == before {
+            return Err(FlowError::Input(format!(
+                "layered photos: {}: no image is at least {w}x{h}",
+                dir.display()
+            )));
+        }
+    }
+    Ok(bank)
+}
+
+/// Reads the ground-truth flow pairs of `dir` in FlyingChairs' layout: `NAME-img0.EXT`,
+/// `NAME-img1.EXT` (any image format) and `NAME-gt.flo` (Middlebury), sorted by `NAME`.
+///
+/// # Errors
+/// [`FlowError::Input`] naming the file that is missing, unreadable, or whose size disagrees
+/// with its pair's, or the directory if it holds no pair.
+pub fn read_flow_pairs(dir: &std::path::Path) -> Result<Vec<(String, FlowSample)>, FlowError> {
+    let err = |e: &dyn std::fmt::Display| FlowError::Input(format!("flow pairs: {e}"));
+    let mut out = Vec::new();
+    for img0 in crate::input::list_images(dir).map_err(|e| err(&e))? {
+        let Some(name) = img0
+            .file_stem()
+            .and_then(|s| s.to_str())
+            .and_then(|s| s.strip_suffix("-img0"))
+        else {
+            continue;
+        };
+        let ext = img0.extension().and_then(|e| e.to_str()).unwrap_or("");
+        let img1 = dir.join(format!("{name}-img1.{ext}"));
+        let gt = dir.join(format!("{name}-gt.flo"));
+        let a = crate::input::FrameImage::open(&img0).map_err(|e| err(&e))?;
+        let b = crate::input::FrameImage::open(&img1).map_err(|e| err(&e))?;
+        let flow = crate::formats::read_flo(&gt).map_err(|e| err(&e))?;
+        let size = (a.width() as usize, a.height() as usize);
+        for (p, s) in [
+            (&img1, (b.width() as usize, b.height() as usize)),
+            (&gt, (flow.width, flow.height)),
+        ] {
+            if s != size {
+                return Err(err(&format!(
+                    "{} is {}x{}, but {} is {}x{}",
+                    p.display(),
+                    s.0,
+                    s.1,
+                    img0.display(),
+                    size.0,
+                    size.1
+                )));
+            }
+        }
+        out.push((
+            name.to_owned(),
+            FlowSample {
+                img0: a.to_rgb(),
+                img1: b.to_rgb(),
+                flow,
+            },
+        ));
+    }
+    if out.is_empty() {
+        return Err(err(&format!("{}: no NAME-img0 image", dir.display())));
+    }
+    Ok(out)
 }
 
 /// Draws one layered pair of size `w x h` whose textures are views of `worlds`.

@@ -33,7 +33,8 @@ mod train;
 pub use flops::{encoder_forward_flops, flow_forward_flops, head_forward_flops};
 pub use infer::{EncodedFrame, Estimator, PairEstimate, frame_to_tensor};
 pub use layered_data::{
-    FlowSample, Textures, layered_pair, layered_pair_from, layered_pair_scaled, texture_bank,
+    FlowSample, Textures, layered_pair, layered_pair_from, layered_pair_scaled, photo_bank,
+    read_flow_pairs, texture_bank,
 };
 pub use loss::{MsLossOutput, MultiSimilarity, mine_pairs, multi_similarity_loss, pose_loss};
 pub use net::{

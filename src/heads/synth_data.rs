@@ -17,7 +17,7 @@
 //! Everything is a function of `(seed, step)`: the batch of step `k` is the same in a resumed run.
 
 use super::layered_data::{
-    FlowSample, Textures, layered_pair_from, layered_pair_scaled, texture_bank,
+    FlowSample, Textures, layered_pair_from, layered_pair_scaled, photo_bank, texture_bank,
 };
 use super::train::{Batch, PairSample, PlaceBatch, TrainingData};
 use crate::flow::FlowError;
@@ -55,6 +55,11 @@ pub struct SynthDataConfig {
     /// views per pair; 0: render per pair. Held-out pairs are always rendered.
     #[serde(default)]
     pub layered_bank: usize,
+    /// Folders of photographs that also texture the layered training pairs (see
+    /// [`photo_bank`]): they join the bank of rendered views, and each pair picks its textures
+    /// uniformly from the whole bank. Held-out pairs stay rendered.
+    #[serde(default)]
+    pub layered_photos: Vec<std::path::PathBuf>,
     /// VO ground truth longer than this many pixels is marked unknown (not trained on): the
     /// lookup radius and pyramid of a small network cannot reach it. `None`: no limit.
     /// Occluded and out-of-view pixels are always unknown.
@@ -96,6 +101,7 @@ impl Default for SynthDataConfig {
             layered_pairs: 0,
             layered_scale: 1.0,
             layered_bank: 0,
+            layered_photos: Vec::new(),
             max_flow: None,
             grayscale: 0.0,
             places: 4,
@@ -219,10 +225,12 @@ impl SynthData {
             .iter()
             .map(|&s| Arc::new(World::new(s)))
             .collect();
-        let bank = if cfg.layered_pairs > 0 && cfg.layered_bank > 0 {
+        let bank = if cfg.layered_pairs > 0 {
             let bw = cfg.sizes.iter().map(|s| s[0]).max().unwrap_or(0) * 3 / 2;
             let bh = cfg.sizes.iter().map(|s| s[1]).max().unwrap_or(0) * 3 / 2;
-            texture_bank(&worlds, cfg.seed, cfg.layered_bank, bw, bh)
+            let mut bank = texture_bank(&worlds, cfg.seed, cfg.layered_bank, bw, bh);
+            bank.extend(photo_bank(&cfg.layered_photos, bw, bh)?);
+            bank
         } else {
             Vec::new()
         };

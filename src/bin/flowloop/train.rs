@@ -7,7 +7,7 @@
 use anyhow::{Context, Result, bail};
 use candle_core::Device;
 use flowloop::heads::{
-    ModelConfig, SynthData, SynthDataConfig, TrainConfig, Trainer, TrainingData,
+    ModelConfig, SynthData, SynthDataConfig, TrainConfig, Trainer, TrainingData, read_flow_pairs,
 };
 use indicatif::{ProgressBar, ProgressStyle};
 use std::io::Write;
@@ -82,6 +82,14 @@ pub struct Args {
     /// Pre-rendered views that texture the layered pairs (0: two ray-cast views per pair).
     #[arg(long, default_value_t = 0)]
     layered_bank: usize,
+    /// A folder of photographs that also texture the layered pairs (repeatable).
+    #[arg(long = "layered-photos", value_name = "DIR")]
+    layered_photos: Vec<PathBuf>,
+    /// A folder of ground-truth flow pairs (`NAME-img0`, `NAME-img1`, `NAME-gt.flo`, as
+    /// FlyingChairs) whose EPE every evaluation also logs, per pair, at the pairs' own size.
+    /// A monitor only: nothing in training reads it.
+    #[arg(long, value_name = "DIR")]
+    eval_flo: Option<PathBuf>,
     /// VO ground truth longer than this (pixels) is not trained on.
     #[arg(long)]
     max_flow: Option<f32>,
@@ -198,6 +206,7 @@ pub fn run(args: Args) -> Result<()> {
         layered_pairs: args.layered,
         layered_scale: args.layered_scale,
         layered_bank: args.layered_bank,
+        layered_photos: args.layered_photos.clone(),
         max_flow: args.max_flow,
         grayscale: args.grayscale,
         places: args.places,
@@ -213,6 +222,10 @@ pub fn run(args: Args) -> Result<()> {
         data_cfg
     );
     let mut data = SynthData::new(data_cfg.clone())?;
+    let monitor_pairs = match &args.eval_flo {
+        Some(dir) => read_flow_pairs(dir)?,
+        None => Vec::new(),
+    };
     let mut log = std::fs::OpenOptions::new()
         .create(true)
         .append(true)
@@ -281,16 +294,24 @@ pub fn run(args: Args) -> Result<()> {
             let pairs = data.eval_pairs()?;
             let r = trainer.evaluate(&pairs, iters)?;
             let layered = trainer.evaluate_flow(&data.eval_flow_pairs()?, iters)?;
+            let mut monitor = serde_json::Map::new();
+            let mut line = String::new();
+            for (name, pair) in &monitor_pairs {
+                let e = trainer.evaluate_flow(std::slice::from_ref(pair), iters)?;
+                line += &format!(", {name} EPE {:.3} (zero {:.3})", e.epe, e.zero_epe);
+                monitor.insert(name.clone(), serde_json::json!(e));
+            }
             bar.println(format!(
                 "step {s}: held-out VO EPE {:.3} px (zero flow {:.3}), layered EPE {:.3} px \
-                 (zero flow {:.3}), rotation {:.3} deg, translation direction {:.2} deg",
+                 (zero flow {:.3}), rotation {:.3} deg, translation direction {:.2} deg{line}",
                 r.epe, r.zero_epe, layered.epe, layered.zero_epe, r.rot_deg, r.trans_dir_deg
             ));
-            writeln!(
-                log,
-                "{}",
-                serde_json::json!({"event": "eval", "step": s, "report": r, "layered": layered})
-            )?;
+            let mut event = serde_json::json!({"event": "eval", "step": s, "report": r,
+                "layered": layered});
+            if !monitor.is_empty() {
+                event["monitor"] = serde_json::Value::Object(monitor);
+            }
+            writeln!(log, "{event}")?;
         }
     }
     bar.finish();
