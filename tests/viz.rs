@@ -442,7 +442,9 @@ fn kitti_recording_holds_every_readme_entity_with_the_pipelines_values() {
             paths::CAMERA,
             paths::TRACKS,
             paths::ESTIMATED,
+            paths::GROUND_TRUTH,
             paths::LOOPS,
+            paths::LOOP_EDGES,
             paths::SIMILARITY,
             paths::ATE,
             paths::LOOP_COUNT,
@@ -557,13 +559,33 @@ fn kitti_recording_holds_every_readme_entity_with_the_pipelines_values() {
         "logged {logged} vs {expected}"
     );
 
-    // Loops: one segment per loop edge at the end, counts as in the result.
-    let loop_rows = rows(&s, paths::LOOPS);
-    let segments = loop_rows.last().unwrap()["LineStrips3D:strips"]
+    // The final ground truth is drawn in the run's frame: the ground truth mapped by the
+    // similarity that best takes it onto the final estimate (the ATE's alignment, inverted).
+    let u = flowloop::eval::umeyama(&gt, &final_positions, true).unwrap();
+    let gt_in_run: Vec<Vec3> = gt
+        .iter()
+        .map(|g| u.rotation * (g * u.scale) + u.translation)
+        .collect();
+    let gt_rows = rows(&s, paths::GROUND_TRUTH);
+    assert_points_eq(
+        &strip(gt_rows.last().unwrap()),
+        &gt_in_run,
+        1e-4,
+        "ground truth in the run's frame",
+    );
+
+    // Loops: one marker and one segment per loop edge at the end, counts as in the result.
+    let loop_edges = result.edges.iter().filter(|e| e.is_loop).count();
+    let markers = rows(&s, paths::LOOPS).last().unwrap()["Points3D:positions"]
         .as_array()
         .unwrap()
         .len();
-    assert_eq!(segments, result.edges.iter().filter(|e| e.is_loop).count());
+    assert_eq!(markers, loop_edges);
+    let segments = rows(&s, paths::LOOP_EDGES).last().unwrap()["LineStrips3D:strips"]
+        .as_array()
+        .unwrap()
+        .len();
+    assert_eq!(segments, loop_edges);
     let count = f64s(&rows(&s, paths::LOOP_COUNT).last().unwrap()["Scalars:scalars"])[0];
     assert_eq!(count, loops as f64);
     let kf_count = f64s(&rows(&s, paths::KEYFRAME_COUNT).last().unwrap()["Scalars:scalars"])[0];
@@ -626,7 +648,9 @@ fn flowloop_run_writes_a_verified_recording() {
     let conditional = [
         paths::FLOW,
         paths::LOOPS,
+        paths::LOOP_EDGES,
         paths::MAP_LOOPS,
+        paths::MAP_LOOP_EDGES,
         paths::EVENTS,
         paths::LOOP_SCORE,
     ];

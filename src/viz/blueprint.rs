@@ -188,6 +188,10 @@ pub fn review_layout(contents: &RunContents, bounds: Option<&SceneBounds>) -> La
     if c.loops {
         map_entities.push(paths::MAP_LOOPS);
     }
+    // The legend is placed from the route's extent, which a saved recording knows at the end.
+    if bounds.is_some() {
+        map_entities.push(paths::MAP_LEGEND);
+    }
     let mut map = ViewSpec::new(
         "map (top-down)",
         ViewClass::Spatial2D,
@@ -213,7 +217,8 @@ pub fn review_layout(contents: &RunContents, bounds: Option<&SceneBounds>) -> La
     if c.ground_truth {
         world_entities.push(paths::GROUND_TRUTH);
     }
-    world_entities.extend([paths::ESTIMATED, paths::KEYFRAMES]);
+    // Keyframes and loop edges are left out: the reviewer adds them on demand.
+    world_entities.push(paths::ESTIMATED);
     if c.loops {
         world_entities.push(paths::LOOPS);
     }
@@ -582,8 +587,22 @@ mod tests {
     }
 
     #[test]
-    fn every_view_shows_known_paths_and_every_path_has_a_view() {
-        let layout = review_layout(&all(), None);
+    fn every_view_shows_known_paths_and_every_path_but_the_on_demand_ones_has_a_view() {
+        // A saved recording's layout knows the route's extent (and so shows the legend).
+        let bounds = SceneBounds {
+            map: [[-10.0, 10.0], [-5.0, 5.0]],
+            world: [[-10.0, 0.0, -5.0], [10.0, 1.0, 5.0]],
+            up: [0.0, -1.0, 0.0],
+        };
+        let streamed = review_layout(&all(), None);
+        assert!(
+            streamed
+                .views()
+                .iter()
+                .all(|v| !v.entities.contains(&paths::MAP_LEGEND)),
+            "a streamed recording has no legend"
+        );
+        let layout = review_layout(&all(), Some(&bounds));
         let mut shown: Vec<&str> = layout
             .views()
             .iter()
@@ -594,8 +613,17 @@ mod tests {
         }
         shown.sort_unstable();
         shown.dedup();
-        let unshown: Vec<&&str> = paths::ALL.iter().filter(|p| !shown.contains(p)).collect();
+        let unshown: Vec<&&str> = paths::ALL
+            .iter()
+            .filter(|p| !shown.contains(p) && !paths::ON_DEMAND.contains(p))
+            .collect();
         assert!(unshown.is_empty(), "paths without a view: {unshown:?}");
+        for p in paths::ON_DEMAND {
+            assert!(
+                !shown.contains(&p),
+                "{p} is on demand but in a default view"
+            );
+        }
     }
 
     #[test]

@@ -176,8 +176,13 @@ pub mod paths {
     pub const ODOMETRY: &str = "world/trajectory/odometry";
     /// Keyframe positions: `Points3D`.
     pub const KEYFRAMES: &str = "world/keyframes";
-    /// Loop closures: `LineStrips3D` between matched keyframes.
+    /// Loop closures: `Points3D`, a marker at each loop edge's query keyframe (its current
+    /// position), green accepted, red rejected by the robust solver.
     pub const LOOPS: &str = "world/loops";
+    /// Loop edges: `LineStrips3D` from the query keyframe's odometry-only position to the
+    /// matched keyframe's current position (how far odometry alone had drifted); not in the
+    /// default views, a reviewer adds it on demand.
+    pub const LOOP_EDGES: &str = "world/loop_edges";
     /// Keyframe descriptor similarity matrix: `Tensor`.
     pub const SIMILARITY: &str = "place/similarity";
     /// Loops and graph optimisations: `TextLog`.
@@ -214,12 +219,20 @@ pub mod paths {
     pub const MAP_ODOMETRY: &str = "map/odometry";
     /// Current camera position on the map: `Points2D`.
     pub const MAP_CAMERA: &str = "map/camera";
-    /// Loop edges on the map: `LineStrips2D` from the query's odometry-only position to the
-    /// matched keyframe's current position.
+    /// Loop closures on the map: `Points2D`, the markers of [`LOOPS`].
     pub const MAP_LOOPS: &str = "map/loops";
+    /// Loop edges on the map: `LineStrips2D`, the segments of [`LOOP_EDGES`] (on demand).
+    pub const MAP_LOOP_EDGES: &str = "map/loop_edges";
+    /// The map's legend: `Points2D`, one labelled marker per colour of the map (at the end of
+    /// a saved run).
+    pub const MAP_LEGEND: &str = "map/legend";
+
+    /// Paths that no default view shows, so that they do not cover the map: a reviewer adds
+    /// them to a view on demand.
+    pub const ON_DEMAND: [&str; 3] = [KEYFRAMES, LOOP_EDGES, MAP_LOOP_EDGES];
 
     /// Every path above that is logged (all but [`MAP`]).
-    pub const ALL: [&str; 27] = [
+    pub const ALL: [&str; 30] = [
         WORLD,
         CAMERA,
         IMAGE,
@@ -230,6 +243,7 @@ pub mod paths {
         ODOMETRY,
         KEYFRAMES,
         LOOPS,
+        LOOP_EDGES,
         SIMILARITY,
         EVENTS,
         ATE,
@@ -247,6 +261,8 @@ pub mod paths {
         MAP_ODOMETRY,
         MAP_CAMERA,
         MAP_LOOPS,
+        MAP_LOOP_EDGES,
+        MAP_LEGEND,
     ];
 }
 

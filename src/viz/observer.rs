@@ -18,19 +18,21 @@ type ErrorSlot = Arc<Mutex<Option<VizError>>>;
 
 /// Estimated (loop-corrected) trajectory: blue.
 const ESTIMATED_COLOR: [u8; 3] = [50, 130, 255];
-/// Ground truth: light gray.
-const GROUND_TRUTH_COLOR: [u8; 3] = [210, 210, 210];
+/// Ground truth: mid gray (visible on light and dark themes).
+const GROUND_TRUTH_COLOR: [u8; 3] = [140, 140, 140];
 /// Odometry only: magenta.
 const ODOMETRY_COLOR: [u8; 3] = [235, 70, 200];
 /// Keyframes: pale blue, tiny (samples of the estimated trajectory).
 const KEYFRAME_COLOR: [u8; 3] = [150, 195, 255];
-/// Current camera on the map: white.
-const CAMERA_COLOR: [u8; 3] = [255, 255, 255];
+/// Current camera on the map: orange (visible on light and dark themes).
+const CAMERA_COLOR: [u8; 3] = [255, 140, 0];
 /// Accepted loop edge: green.
 const LOOP_COLOR: [u8; 3] = [0, 220, 90];
 /// Loop edge rejected by the robust solver: red.
 const REJECTED_COLOR: [u8; 3] = [240, 40, 40];
 const OUTLIER_COLOR: [u8; 3] = [128, 128, 128];
+/// Draw order of the ground truth on the map; odometry, estimated and loop markers above it.
+const MAP_TRACK_ORDER: f32 = 30.0;
 /// Series of the `ms per stage` plot: names and colours.
 const TIMING_SERIES: [(&str, &str, [u8; 3]); 4] = [
     (paths::ODOMETRY_MS, "odometry", [80, 160, 255]),
@@ -38,6 +40,20 @@ const TIMING_SERIES: [(&str, &str, [u8; 3]); 4] = [
     (paths::GRAPH_MS, "pose graph", [0, 210, 120]),
     (paths::TOTAL_MS, "total", [230, 230, 230]),
 ];
+
+/// The ground-truth positions `gt` in the run's frame: mapped by the similarity (Umeyama) that
+/// best takes the ground truth `x` onto the estimate `y` of the same frames, the alignment of
+/// the Sim(3) ATE, so that the map shows the estimate against the ground truth at its scale.
+/// `gt` unchanged when the fit is degenerate (fewer than 3 frames, or collinear ones).
+fn in_run_frame(gt: &[Vec3], x: &[Vec3], y: &[Vec3]) -> Vec<Vec3> {
+    match crate::eval::umeyama(x, y, true) {
+        Ok(u) if x.len() >= 3 && u.scale.is_finite() && u.scale > 0.0 => gt
+            .iter()
+            .map(|g| u.rotation * (g * u.scale) + u.translation)
+            .collect(),
+        _ => gt.to_vec(),
+    }
+}
 
 /// The top-down map: the ground plane of the first camera.
 #[derive(Clone, Copy, Debug)]
@@ -141,6 +157,8 @@ pub struct RerunObserver {
     /// Odometry-only position of every frame so far.
     odometry: Vec<Vec3>,
     map: Option<MapBasis>,
+    /// The map's legend is logged (the end of a saved run): tracks are then unlabelled.
+    legend: bool,
     ate: RunningSim3Ate,
     /// Unit descriptors of the keyframes that have one, in keyframe order.
     descriptors: Vec<Vec<f32>>,
@@ -218,6 +236,7 @@ impl RerunObserver {
             ground_truth: Vec::new(),
             odometry: Vec::new(),
             map: None,
+            legend: false,
             ate: RunningSim3Ate::new(),
             descriptors: Vec::new(),
             similarity: Vec::new(),
@@ -485,8 +504,17 @@ impl RerunObserver {
         }
     }
 
-    /// A trajectory in 3-D and on the map, labelled.
-    fn log_track(&self, world: &str, map: &str, pts: &[Vec3], c: [u8; 3], label: &str) {
+    /// A trajectory in 3-D and on the map, labelled; on the map, tracks with a higher
+    /// `draw_order` are drawn over the others (the loop markers over all of them).
+    fn log_track(
+        &self,
+        world: &str,
+        map: &str,
+        pts: &[Vec3],
+        c: [u8; 3],
+        label: &str,
+        draw_order: f32,
+    ) {
         if pts.len() < 2 {
             return;
         }
@@ -503,7 +531,8 @@ impl RerunObserver {
                 .with_colors([color(c)])
                 .with_radii([rerun::Radius::new_ui_points(1.5)])
                 .with_labels([label])
-                .with_show_labels(true),
+                .with_show_labels(!self.legend)
+                .with_draw_order(draw_order),
         );
     }
 
@@ -515,6 +544,7 @@ impl RerunObserver {
             &pts,
             ESTIMATED_COLOR,
             "estimated",
+            MAP_TRACK_ORDER + 2.0,
         );
     }
 
@@ -525,6 +555,7 @@ impl RerunObserver {
             pts,
             ODOMETRY_COLOR,
             "odometry only",
+            MAP_TRACK_ORDER + 1.0,
         );
     }
 
@@ -535,6 +566,7 @@ impl RerunObserver {
             pts,
             GROUND_TRUTH_COLOR,
             "ground truth",
+            MAP_TRACK_ORDER,
         );
     }
 
@@ -554,9 +586,10 @@ impl RerunObserver {
         self.odometry.get(i).copied()
     }
 
-    /// Loop edges of the keyframe graph, in 3-D and on the map: from the query keyframe's
-    /// odometry-only position (where odometry alone put it) to the matched keyframe's current
-    /// position; edges the robust solver rejected in red.
+    /// Loop closures of the keyframe graph, in 3-D and on the map: a marker at each loop
+    /// edge's query keyframe (its current position) and, on demand, the edge from the query
+    /// keyframe's odometry-only position (where odometry alone put it) to the matched
+    /// keyframe's current position; green accepted, red rejected by the robust solver.
     fn log_loops(
         &self,
         keyframe_frames: &[usize],
@@ -564,15 +597,18 @@ impl RerunObserver {
         edges: &[GraphEdge],
         rejected: &[usize],
     ) {
+        let mut markers = Vec::new();
         let mut strips = Vec::new();
         let mut colors = Vec::new();
         for (i, e) in edges.iter().enumerate().filter(|(_, e)| e.is_loop) {
-            let (Some(m), Some(q)) = (
+            let (Some(m), Some(now), Some(q)) = (
                 keyframe_poses.get(e.from),
+                keyframe_poses.get(e.to),
                 keyframe_frames.get(e.to).and_then(|&f| self.odometry_at(f)),
             ) else {
                 continue;
             };
+            markers.push(now.translation);
             strips.push([q, m.translation]);
             colors.push(color(if rejected.contains(&i) {
                 REJECTED_COLOR
@@ -583,23 +619,38 @@ impl RerunObserver {
         if strips.is_empty() {
             return;
         }
-        let world: Vec<[glam::Vec3; 2]> = strips.iter().map(|[a, b]| [vec3(a), vec3(b)]).collect();
+        let marker_radius = rerun::Radius::new_ui_points(2.0);
+        let edge_radius = rerun::Radius::new_ui_points(1.5);
         self.log(
             paths::LOOPS,
+            &rerun::Points3D::new(markers.iter().map(vec3))
+                .with_colors(colors.clone())
+                .with_radii([marker_radius]),
+        );
+        let world: Vec<[glam::Vec3; 2]> = strips.iter().map(|[a, b]| [vec3(a), vec3(b)]).collect();
+        self.log(
+            paths::LOOP_EDGES,
             &rerun::LineStrips3D::new(world)
                 .with_colors(colors.clone())
-                .with_radii([rerun::Radius::new_ui_points(2.0)]),
+                .with_radii([edge_radius]),
         );
         if let Some(m) = &self.map {
+            self.log(
+                paths::MAP_LOOPS,
+                &rerun::Points2D::new(markers.iter().map(|p| m.project(p)))
+                    .with_colors(colors.clone())
+                    .with_radii([marker_radius])
+                    .with_draw_order(MAP_TRACK_ORDER + 10.0),
+            );
             let map: Vec<[[f32; 2]; 2]> = strips
                 .iter()
                 .map(|[a, b]| [m.project(a), m.project(b)])
                 .collect();
             self.log(
-                paths::MAP_LOOPS,
+                paths::MAP_LOOP_EDGES,
                 &rerun::LineStrips2D::new(map)
                     .with_colors(colors)
-                    .with_radii([rerun::Radius::new_ui_points(2.5)]),
+                    .with_radii([edge_radius]),
             );
         }
     }
@@ -697,6 +748,42 @@ impl RerunObserver {
         })
     }
 
+    /// The map's legend, in its top-left corner: one labelled marker per colour that the map
+    /// shows. From then on the map's tracks carry no labels of their own (they overlap where
+    /// the estimate meets the ground truth).
+    fn log_legend(&mut self, b: &SceneBounds, ground_truth: bool, result: &SlamResult) {
+        let mut items = vec![("estimated (loop-corrected)", ESTIMATED_COLOR)];
+        if ground_truth {
+            items.push(("ground truth (Sim(3)-aligned)", GROUND_TRUTH_COLOR));
+        }
+        items.push(("odometry only", ODOMETRY_COLOR));
+        if result.edges.iter().any(|e| e.is_loop) {
+            items.push(("loop closure", LOOP_COLOR));
+        }
+        if !result.rejected_edges.is_empty() {
+            items.push(("loop rejected by the solver", REJECTED_COLOR));
+        }
+        items.push(("camera", CAMERA_COLOR));
+        let [x, y] = b.map;
+        let step = 0.045 * (y[1] - y[0]);
+        let positions = (0..items.len()).map(|i| {
+            [
+                (x[0] + 0.03 * (x[1] - x[0])) as f32,
+                (y[0] + step * (i as f64 + 1.0)) as f32,
+            ]
+        });
+        self.log(
+            paths::MAP_LEGEND,
+            &rerun::Points2D::new(positions)
+                .with_colors(items.iter().map(|(_, c)| color(*c)))
+                .with_labels(items.iter().map(|(l, _)| *l))
+                .with_show_labels(true)
+                .with_radii([rerun::Radius::new_ui_points(5.0)])
+                .with_draw_order(MAP_TRACK_ORDER + 30.0),
+        );
+        self.legend = true;
+    }
+
     fn send_blueprint(&mut self, bounds: Option<&SceneBounds>) {
         if self.blueprint_sent {
             return;
@@ -735,7 +822,8 @@ impl Observer for RerunObserver {
                 paths::MAP_CAMERA,
                 &rerun::Points2D::new([m.project(&out.world_from_cam.translation)])
                     .with_colors([color(CAMERA_COLOR)])
-                    .with_radii([rerun::Radius::new_ui_points(4.0)]),
+                    .with_radii([rerun::Radius::new_ui_points(4.0)])
+                    .with_draw_order(MAP_TRACK_ORDER + 20.0),
             );
         }
         let every = self.opts.images_every;
@@ -804,7 +892,13 @@ impl Observer for RerunObserver {
             self.keyframes_since_trajectory = 0;
             self.log_estimated(t);
             let gt: Vec<Vec3> = self.ground_truth.iter().flatten().copied().collect();
-            self.log_ground_truth(&gt);
+            let (x, y): (Vec<Vec3>, Vec<Vec3>) = t
+                .poses()
+                .iter()
+                .zip(&self.ground_truth)
+                .filter_map(|(p, g)| Some(((*g)?, p.translation)))
+                .unzip();
+            self.log_ground_truth(&in_run_frame(&gt, &x, &y));
             self.log_odometry(&self.odometry);
             self.log_keyframes(slam.keyframe_poses().into_iter().map(|(_, p)| p));
         }
@@ -885,6 +979,19 @@ impl Observer for RerunObserver {
             Some(gt) => gt.poses().iter().map(|p| p.translation).collect(),
             None => self.ground_truth.iter().flatten().copied().collect(),
         };
+        let ground_truth = if ground_truth.len() == estimated.len() {
+            in_run_frame(&ground_truth, &ground_truth, &estimated)
+        } else {
+            ground_truth
+        };
+        let bounds = self.bounds(&[
+            estimated.as_slice(),
+            odometry.as_slice(),
+            ground_truth.as_slice(),
+        ]);
+        if let Some(b) = &bounds {
+            self.log_legend(b, !ground_truth.is_empty(), result);
+        }
         self.log_estimated(&result.trajectory);
         self.log_odometry(&odometry);
         self.log_ground_truth(&ground_truth);
@@ -906,11 +1013,6 @@ impl Observer for RerunObserver {
         {
             self.event(ev.loops.to_string());
         }
-        let bounds = self.bounds(&[
-            estimated.as_slice(),
-            odometry.as_slice(),
-            ground_truth.as_slice(),
-        ]);
         self.send_blueprint(bounds.as_ref());
     }
 }
