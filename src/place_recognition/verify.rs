@@ -103,6 +103,11 @@ pub struct VerifyParams {
     pub min_parallax_deg: f64,
     /// Largest reprojection error of a triangulated local-map point, pixels.
     pub triangulation_px: f64,
+    /// Smallest standard deviation of a measured loop scale (of `ln s`) that the loop's
+    /// information may state: the scatter of a few local-map points understates what their
+    /// two-view depths share (one baseline, one plane), so a loop's scale information is capped
+    /// at `1 / min_scale_std^2`. 0: no cap.
+    pub min_scale_std: f64,
     /// RANSAC seed.
     pub seed: u64,
 }
@@ -128,6 +133,7 @@ impl Default for VerifyParams {
             require_essential: true,
             min_parallax_deg: 1.0,
             triangulation_px: 2.0,
+            min_scale_std: 0.0,
             seed: 0,
         }
     }
@@ -733,6 +739,20 @@ fn fit_one(rot: &Quat, t: &Vec3, p: &Pair3) -> Option<f64> {
 /// # Errors
 /// The [`Rejection`] reason.
 pub fn verify_pair(
+    q: &KeyframeFeatures,
+    m: &KeyframeFeatures,
+    params: &VerifyParams,
+) -> Result<Verified, Rejection> {
+    let mut v = verify_pair_uncapped(q, m, params)?;
+    if v.scale_measured && params.min_scale_std > 0.0 {
+        let cap = params.min_scale_std.powi(2).recip();
+        v.information[(6, 6)] = v.information[(6, 6)].min(cap);
+    }
+    Ok(v)
+}
+
+/// [`verify_pair`] without the cap on the scale information.
+fn verify_pair_uncapped(
     q: &KeyframeFeatures,
     m: &KeyframeFeatures,
     params: &VerifyParams,

@@ -21,7 +21,8 @@ pub fn sesync_objective<V: PoseVariable<D>, const D: usize>(
             let r = V::chordal_residual(&x[i], &x[j], &e.measurement, kappa, tau)?;
             Some(r.residual.rows(0, r.rows).norm_squared())
         })
-        .sum()
+        .collect::<Option<Vec<f64>>>()
+        .map(|v| v.iter().sum())
 }
 
 /// The g2o χ²: `Σ eᵀ Λ e` over edges and priors, `e` the tangent error of
@@ -37,6 +38,8 @@ pub fn chi2<V: PoseVariable<D>, const D: usize>(graph: &PoseGraph<V, D>) -> f64 
             let ev = r.residual.fixed_rows::<D>(0);
             (ev.transpose() * e.information * ev)[(0, 0)]
         })
+        .collect::<Vec<f64>>()
+        .iter()
         .sum();
     let priors: f64 = graph
         .priors()

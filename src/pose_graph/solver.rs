@@ -385,7 +385,10 @@ impl<V: PoseVariable<D>, const D: usize> Problem<V, D> {
     }
 
     fn cost(&self, x: &[V], k: Kernel) -> f64 {
-        let e: f64 = self
+        // Collected, then summed in edge order: the order of a parallel sum (and so its last
+        // bits) depends on the scheduling, and one bit can flip an accept / reject of the
+        // Levenberg-Marquardt step, which made identical runs end differently.
+        let costs: Vec<f64> = self
             .edges
             .par_iter()
             .map(|e| {
@@ -396,7 +399,8 @@ impl<V: PoseVariable<D>, const D: usize> Problem<V, D> {
                 let s = r.residual.rows(0, r.rows).norm_squared();
                 if e.robust { k.cost(s) } else { s }
             })
-            .sum();
+            .collect();
+        let e: f64 = costs.iter().sum();
         let p: f64 = self
             .priors
             .iter()
