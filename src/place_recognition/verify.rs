@@ -106,7 +106,10 @@ pub struct VerifyParams {
     /// Smallest standard deviation of a measured loop scale (of `ln s`) that the loop's
     /// information may state: the scatter of a few local-map points understates what their
     /// two-view depths share (one baseline, one plane), so a loop's scale information is capped
-    /// at `1 / min_scale_std^2`. 0: no cap.
+    /// at `1 / min_scale_std^2`. 0: no cap. The default 0.05 was measured on the README's
+    /// two-lap demo over the odometry's RANSAC seeds 0, 1, 2: loop-closed Sim(3) ATE 5.27,
+    /// 4.23, 7.58 m without the cap, 1.55, 3.78, 3.78 m with it (0.03: 4.24 m, 0.1: 3.46 m on
+    /// seed 0).
     pub min_scale_std: f64,
     /// RANSAC seed.
     pub seed: u64,
@@ -133,7 +136,7 @@ impl Default for VerifyParams {
             require_essential: true,
             min_parallax_deg: 1.0,
             triangulation_px: 2.0,
-            min_scale_std: 0.0,
+            min_scale_std: 0.05,
             seed: 0,
         }
     }

@@ -752,23 +752,25 @@ impl RerunObserver {
     /// shows. From then on the map's tracks carry no labels of their own (they overlap where
     /// the estimate meets the ground truth).
     fn log_legend(&mut self, b: &SceneBounds, ground_truth: bool, result: &SlamResult) {
-        let mut items = vec![("estimated (loop-corrected)", ESTIMATED_COLOR)];
+        let mut items = vec![("estimated", ESTIMATED_COLOR)];
         if ground_truth {
-            items.push(("ground truth (Sim(3)-aligned)", GROUND_TRUTH_COLOR));
+            items.push(("ground truth (aligned)", GROUND_TRUTH_COLOR));
         }
         items.push(("odometry only", ODOMETRY_COLOR));
         if result.edges.iter().any(|e| e.is_loop) {
             items.push(("loop closure", LOOP_COLOR));
         }
         if !result.rejected_edges.is_empty() {
-            items.push(("loop rejected by the solver", REJECTED_COLOR));
+            items.push(("loop rejected", REJECTED_COLOR));
         }
         items.push(("camera", CAMERA_COLOR));
         let [x, y] = b.map;
         let step = 0.045 * (y[1] - y[0]);
+        // Labels are centred on their markers: 12 % of the width in from the left edge keeps
+        // the longest one inside the view.
         let positions = (0..items.len()).map(|i| {
             [
-                (x[0] + 0.03 * (x[1] - x[0])) as f32,
+                (x[0] + 0.12 * (x[1] - x[0])) as f32,
                 (y[0] + step * (i as f64 + 1.0)) as f32,
             ]
         });
