@@ -19,7 +19,9 @@
 # otherwise the phase starts from the previous phase's weights (`--init`).
 #
 # Environment: DEVICE=cpu|cuda (default: cuda when nvidia-smi sees a GPU), THREADS (CPU
-# threads, default 1), FLOWLOOP (a prebuilt binary; default: build it with cargo).
+# threads, default 1), FLOWLOOP (a prebuilt binary; default: build it with cargo),
+# FLOWLOOP_DATA (the shared data folder with the photographs and FlyingChairs; default
+# ../shared/data).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
