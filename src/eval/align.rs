@@ -124,6 +124,13 @@ pub struct Umeyama {
     pub scale: f64,
 }
 
+impl Umeyama {
+    /// The fitted transform of one point: `c R x + t`.
+    pub fn transform_point(&self, x: &Vec3) -> Vec3 {
+        self.rotation * (x * self.scale) + self.translation
+    }
+}
+
 /// Umeyama's least-squares similarity (or rigid, `with_scale = false`) transform taking the
 /// points `x` onto `y` (see the [module docs](self)).
 ///

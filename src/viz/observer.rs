@@ -47,10 +47,9 @@ const TIMING_SERIES: [(&str, &str, [u8; 3]); 4] = [
 /// `gt` unchanged when the fit is degenerate (fewer than 3 frames, or collinear ones).
 fn in_run_frame(gt: &[Vec3], x: &[Vec3], y: &[Vec3]) -> Vec<Vec3> {
     match crate::eval::umeyama(x, y, true) {
-        Ok(u) if x.len() >= 3 && u.scale.is_finite() && u.scale > 0.0 => gt
-            .iter()
-            .map(|g| u.rotation * (g * u.scale) + u.translation)
-            .collect(),
+        Ok(u) if x.len() >= 3 && u.scale.is_finite() && u.scale > 0.0 => {
+            gt.iter().map(|g| u.transform_point(g)).collect()
+        }
         _ => gt.to_vec(),
     }
 }
