@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # flowloop's geometric odometry against the OpenCV LK + 5-point baseline (benches/opencv_vo.py),
-# in the same command, on the real KITTI fixtures: frames/s of both and their ratio, and the
-# Sim(3) ATE and KITTI drift of both trajectories (flowloop eval).
+# in the same command, on the real KITTI fixtures: frames/s of both and their ratio, the
+# Sim(3) ATE and KITTI drift of both trajectories (flowloop eval), and flowloop's milliseconds
+# per frame by stage.
 #
 #   benches/vo_vs_opencv.sh [FLOWLOOP_BINARY]
 #
@@ -41,6 +42,7 @@ row='%-16s %5s %12s %12s %7s %10s %10s %9s %9s\n'
 # shellcheck disable=SC2059
 printf "$row" sequence seed "flowloop f/s" "OpenCV f/s" ratio "ATE fl (m)" "ATE cv (m)" \
   "t_rel fl" "t_rel cv"
+stages=()
 for seq in kitti/00-first100 kitti/07-video-0-499; do
   dir="$data/$seq"
   gt="$dir/poses.txt"
@@ -49,11 +51,18 @@ for seq in kitti/00-first100 kitti/07-video-0-499; do
   cv_trel="$(trel "$gt" "$tmp/cv.txt")"
   for seed in $seeds; do
     printf '[geometric]\nseed = %d\n' "$seed" > "$tmp/seed.toml"
-    fl_fps="$("$bin" run kitti "$dir" --loop-closure none --config "$tmp/seed.toml" \
-      --out "$tmp/fl.txt" --json | field frames_per_second "%.1f")"
+    "$bin" run kitti "$dir" --loop-closure none --config "$tmp/seed.toml" \
+      --out "$tmp/fl.txt" --json > "$tmp/fl.json"
+    fl_fps="$(field frames_per_second "%.1f" < "$tmp/fl.json")"
+    stages+=("$(basename "$seq") seed $seed: $("$py" -c 'import json,sys
+d = json.load(sys.stdin).get("odometry_ms_per_frame", {})
+print(", ".join("%s %.1f" % kv for kv in d.items()))' < "$tmp/fl.json")")
     ratio="$("$py" -c "print('%.2fx' % ($fl_fps / $cv_fps))" 2> /dev/null || echo "-")"
     # shellcheck disable=SC2059
     printf "$row" "$(basename "$seq")" "$seed" "$fl_fps" "$cv_fps" "$ratio" \
       "$(ate "$gt" "$tmp/fl.txt")" "$cv_ate" "$(trel "$gt" "$tmp/fl.txt")" "$cv_trel"
   done
 done
+echo
+echo "flowloop odometry, milliseconds per frame by stage:"
+printf '  %s\n' "${stages[@]}"

@@ -221,6 +221,7 @@ fn a_run_held_at_the_first_pose_is_evaluated_unaligned() {
         rejected_candidates: Vec::new(),
         rejected_edges: Vec::new(),
         odometry_held: 9,
+        odometry_stage_ms: Vec::new(),
     };
     let ev = evaluate_run(&result).unwrap().unwrap();
     assert_eq!(ev.alignment, flowloop::eval::Alignment::None);

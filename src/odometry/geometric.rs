@@ -32,7 +32,7 @@ use super::{Correspondence, Odometry, OdometryError, OdometryEstimate, ScaleSour
 use crate::geometry::{Mat6, PinholeIntrinsics, Se3, Vec3};
 use crate::input::Frame;
 use kornia_image::{Image, ImageSize};
-use kornia_imgproc::features::{CellDetectConfig, fast_detect_cells_u8};
+use kornia_imgproc::features::CellDetectConfig;
 use kornia_imgproc::optical_flow_pyr_lk::PyrLKParams;
 use serde::{Deserialize, Serialize};
 use std::collections::HashMap;
@@ -122,6 +122,28 @@ pub struct GeometricOdometry {
     last_step: f64,
     next_id: u64,
     window: Option<Window>,
+    /// Milliseconds per stage so far, in the order of [`STAGES`].
+    stage_ms: [f64; STAGES.len()],
+}
+
+/// The stages that [`GeometricOdometry`] times ([`Odometry::stage_ms`]): image conversion,
+/// pyramid and gradients, LK forward and backward, the 5-point RANSAC, the scale (and window),
+/// and corner detection.
+const STAGES: [&str; 7] = [
+    "convert",
+    "pyramid",
+    "lk_forward",
+    "lk_backward",
+    "five_point",
+    "scale",
+    "detect",
+];
+
+/// Adds the milliseconds since `*t` to `acc`, and restarts `*t`.
+fn lap(acc: &mut f64, t: &mut std::time::Instant) {
+    let now = std::time::Instant::now();
+    *acc += (now - *t).as_secs_f64() * 1e3;
+    *t = now;
 }
 
 impl GeometricOdometry {
@@ -137,6 +159,7 @@ impl GeometricOdometry {
             window: (cfg.window_keyframes > 0)
                 .then(|| Window::new(cfg.window_keyframes, cfg.window_huber_px)),
             cfg,
+            stage_ms: [0.0; STAGES.len()],
         }
     }
 
@@ -186,7 +209,7 @@ impl GeometricOdometry {
             arc_length: 9,
             border: 12,
         };
-        let mut corners = fast_detect_cells_u8(img, &cfg, Some(&occupied));
+        let mut corners = super::fast_cells::fast_cells(img, &cfg, Some(&occupied));
         corners.sort_by(|a, b| b.response.total_cmp(&a.response));
         let room = self.cfg.max_features - self.tracks.len();
         for c in corners.into_iter().take(room) {
@@ -215,6 +238,7 @@ fn follow(
     reference: &mut LkPyramid,
     cur: &mut LkPyramid,
     index: usize,
+    lk_ms: &mut [f64],
 ) -> Result<Vec<(Track, [f32; 2])>, OdometryError> {
     let err = |e: kornia_imgproc::optical_flow_pyr_lk::PyrLKError| OdometryError::Image {
         index,
@@ -226,8 +250,11 @@ fn follow(
     let params = lk_params(cfg);
     let prev_pts: Vec<[f32; 2]> = tracks.iter().map(|t| t.at_ref).collect();
     let seeds: Vec<[f32; 2]> = tracks.iter().map(|t| t.last).collect();
+    let mut t = std::time::Instant::now();
     let fwd = lk_track(reference, cur, &prev_pts, &seeds, &params).map_err(err)?;
+    lap(&mut lk_ms[0], &mut t);
     let bwd = lk_track(cur, reference, &fwd.next_pts, &prev_pts, &params).map_err(err)?;
+    lap(&mut lk_ms[1], &mut t);
     let (w, h) = cur.image_size();
     let (w, h) = (w as f32, h as f32);
     let max_fb2 = cfg.max_forward_backward_px * cfg.max_forward_backward_px;
@@ -292,6 +319,10 @@ impl Odometry for GeometricOdometry {
         "geometric"
     }
 
+    fn stage_ms(&self) -> Vec<(&'static str, f64)> {
+        STAGES.iter().copied().zip(self.stage_ms).collect()
+    }
+
     fn track(&mut self, frame: &Frame) -> Result<Option<OdometryEstimate>, OdometryError> {
         let k = frame.intrinsics;
         if let Some(k0) = self.intrinsics
@@ -306,12 +337,15 @@ impl Odometry for GeometricOdometry {
             });
         }
         self.intrinsics = Some(k);
+        let mut t = std::time::Instant::now();
         let (u8img, f32img) = Self::images(frame)?;
+        lap(&mut self.stage_ms[0], &mut t);
         let mut pyramid =
             LkPyramid::new(&f32img, self.cfg.lk_levels).map_err(|e| OdometryError::Image {
                 index: frame.index,
                 message: e.to_string(),
             })?;
+        lap(&mut self.stage_ms[1], &mut t);
         let Some(reference) = self.reference.as_mut() else {
             self.reference = Some(Reference {
                 index: frame.index,
@@ -319,6 +353,7 @@ impl Odometry for GeometricOdometry {
                 world_from_cam_gt: frame.world_from_cam,
             });
             self.replenish(&u8img);
+            lap(&mut self.stage_ms[6], &mut t);
             if let Some(w) = self.window.as_mut() {
                 w.start(self.tracks.iter().map(|t| (t.id, normalized(&k, t.at_ref))));
             }
@@ -332,7 +367,9 @@ impl Odometry for GeometricOdometry {
             &mut reference.pyramid,
             &mut pyramid,
             frame.index,
+            &mut self.stage_ms[2..4],
         )?;
+        t = std::time::Instant::now();
         let parallax = median(
             followed
                 .iter()
@@ -397,6 +434,7 @@ impl Odometry for GeometricOdometry {
                 }));
             }
         };
+        lap(&mut self.stage_ms[4], &mut t);
         let cur_from_ref_unit = two_view.cam2_from_cam1;
         let correspondences = correspondences(&followed, Some(&two_view.inliers));
 
@@ -468,6 +506,7 @@ impl Odometry for GeometricOdometry {
             .map(|(i, x)| (followed[*i].0.id, cur_from_ref.transform_point(&(x * step))))
             .collect();
 
+        lap(&mut self.stage_ms[5], &mut t);
         // The frame becomes the reference; keep inlier tracks only.
         self.tracks = followed
             .iter()
@@ -486,6 +525,7 @@ impl Odometry for GeometricOdometry {
             world_from_cam_gt: frame.world_from_cam,
         });
         self.replenish(&u8img);
+        lap(&mut self.stage_ms[6], &mut t);
 
         Ok(Some(OdometryEstimate {
             reference: ref_index,

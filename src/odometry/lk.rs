@@ -5,25 +5,28 @@
 //! 370-row KITTI image the levels 2-3 are 93 and 47 rows high, so most windows straddle a border
 //! and the slow path took 55 % of a frame (`perf`, 1226x370). Two changes remove that cost:
 //!
-//! - **Padding.** Each frame is padded by replicating its border, by `(10 + 2) 2^L` pixels at
-//!   level 0 for `L` pyramid levels above the base, so that every window around a point of the
-//!   original image (and up to 2 pixels beyond it) is interior at every level. kornia's
-//!   default [`BorderMode::Clamp`] samples a clamped coordinate, which is exactly what a
-//!   replicated border holds, so the samples of the image are unchanged; only the Scharr
-//!   gradients at the original border and the pyramid's border values differ (the padded
-//!   image is smoothed across its true border instead of a clamped one).
+//! - **Padding.** Each pyramid level is padded by replicating its border, by `(10 + 2)` pixels
+//!   at the coarsest level and twice that per level below (`(10 + 2) 2^(L - l)` at level `l`
+//!   of `L`: one padding in level-0 pixels, as kornia's coordinates scale by 2 per level), so
+//!   that every window around a point of the original image (and up to 2 pixels beyond it) is
+//!   interior at every level. The levels are smoothed and decimated before they are padded:
+//!   the level-0 padding of a 3-level pyramid is 96 pixels per side, and would double the
+//!   area of a KITTI image. Tracking uses [`BorderMode::Reject`]: a window that leaves the
+//!   padded level is a track leaving the image, and it stops there (with `Clamp` such a track
+//!   ran its remaining iterations on kornia's per-pixel slow path, 20 % of a KITTI frame).
+//! - **Own kernels** for the pyramid ([`pyrdown`]) and the Scharr gradients ([`scharr`]):
+//!   kornia's are per-pixel loops with bounds checks; these are separable or written over
+//!   row slices so that they vectorise, and run row-parallel.
 //! - **Reuse.** A frame's pyramid and gradients are built once ([`LkPyramid::new`]) and serve as
 //!   the "next" image of the forward call and the "previous" image of the backward call, then
 //!   as the reference of later frames; kornia's `build_lk_precomputed` builds two pyramids and
 //!   one gradient pyramid per call, i.e. four pyramids and two gradient pyramids per frame.
 
 use kornia_image::{Image, ImageError, ImageSize};
-use kornia_imgproc::filter::scharr_spatial_gradient_float;
 use kornia_imgproc::optical_flow_pyr_lk::{
     BorderMode, PyrLKError, PyrLKParams, PyrLKPrecomputed, PyrLKResult,
     calc_optical_flow_pyr_lk_with_precomputed,
 };
-use kornia_imgproc::pyramid::pyrdown_f32;
 
 /// Half of kornia's fixed 21x21 LK window, plus the 1-pixel margin of its fast path and one
 /// pixel of slack for points just outside the image.
@@ -69,8 +72,117 @@ fn pad_replicate(img: &Image<f32, 1>, pad: usize) -> Result<Image<f32, 1>, Image
     )
 }
 
+/// `i` reflected into `0..n` without repeating the edge (OpenCV's `BORDER_REFLECT_101`).
+fn reflect_101(i: isize, n: usize) -> usize {
+    let n = n as isize;
+    if n == 1 {
+        return 0;
+    }
+    let r = if i < 0 { -i } else { i };
+    (if r >= n { 2 * n - 2 - r } else { r }).clamp(0, n - 1) as usize
+}
+
+/// One level up a Gaussian pyramid: kornia's [`pyrdown_f32`] (5x5 binomial kernel
+/// `[1 4 6 4 1] / 16` on both axes, reflect-101 border, every second pixel kept, sides rounded
+/// up), computed separably and row-parallel. kornia's version is a 25-tap loop with bounds
+/// checks on one thread, 10 % of a KITTI frame.
+fn pyrdown(src: &Image<f32, 1>) -> Result<Image<f32, 1>, ImageError> {
+    use rayon::prelude::*;
+    const K: [f32; 5] = [0.0625, 0.25, 0.375, 0.25, 0.0625];
+    let (w, h) = (src.width(), src.height());
+    let (dw, dh) = (w.div_ceil(2), h.div_ceil(2));
+    let data = src.as_slice();
+    let mut out = vec![0.0f32; dw * dh];
+    out.par_chunks_mut(dw).enumerate().for_each_init(
+        || vec![0.0f32; w],
+        |tmp, (y, row)| {
+            // Vertical pass over the full width (vectorises), then the horizontal one.
+            let rows: [&[f32]; 5] = std::array::from_fn(|k| {
+                let r = reflect_101(2 * y as isize + k as isize - 2, h);
+                &data[r * w..][..w]
+            });
+            for (x, t) in tmp.iter_mut().enumerate() {
+                *t = K[0] * rows[0][x]
+                    + K[1] * rows[1][x]
+                    + K[2] * rows[2][x]
+                    + K[3] * rows[3][x]
+                    + K[4] * rows[4][x];
+            }
+            for (x, o) in row.iter_mut().enumerate() {
+                let c = 2 * x as isize;
+                *o = if c >= 2 && (c as usize) + 2 < w {
+                    let c = c as usize;
+                    K[0] * tmp[c - 2]
+                        + K[1] * tmp[c - 1]
+                        + K[2] * tmp[c]
+                        + K[3] * tmp[c + 1]
+                        + K[4] * tmp[c + 2]
+                } else {
+                    (0..5)
+                        .map(|k| K[k] * tmp[reflect_101(c + k as isize - 2, w)])
+                        .sum()
+                };
+            }
+        },
+    );
+    Image::new(
+        ImageSize {
+            width: dw,
+            height: dh,
+        },
+        out,
+    )
+}
+
+/// The normalised 3x3 Scharr gradients of `img` (kornia's
+/// [`kornia_imgproc::filter::scharr_spatial_gradient_float`] kernel, weights 3/32 and 10/32,
+/// replicated border), row by row in parallel. kornia's version takes 15 % of a KITTI frame:
+/// it runs a generic 9-tap loop with a border test per pixel.
+fn scharr(img: &Image<f32, 1>) -> Result<(Image<f32, 1>, Image<f32, 1>), ImageError> {
+    use rayon::prelude::*;
+    let (w, h) = (img.width(), img.height());
+    let src = img.as_slice();
+    let mut gx = vec![0.0f32; w * h];
+    let mut gy = vec![0.0f32; w * h];
+    const A: f32 = 0.09375;
+    const B: f32 = 0.3125;
+    gx.par_chunks_mut(w)
+        .zip(gy.par_chunks_mut(w))
+        .enumerate()
+        .for_each(|(r, (ox, oy))| {
+            let up = &src[r.saturating_sub(1) * w..][..w];
+            let mid = &src[r * w..][..w];
+            let dn = &src[(r + 1).min(h - 1) * w..][..w];
+            let at = |c: isize| c.clamp(0, w as isize - 1) as usize;
+            let edge = |c: usize, ox: &mut [f32], oy: &mut [f32]| {
+                let (l, m, rr) = (at(c as isize - 1), c, at(c as isize + 1));
+                ox[c] = A * (up[rr] - up[l]) + B * (mid[rr] - mid[l]) + A * (dn[rr] - dn[l]);
+                oy[c] = A * (dn[l] - up[l]) + B * (dn[m] - up[m]) + A * (dn[rr] - up[rr]);
+            };
+            edge(0, ox, oy);
+            if w > 2 {
+                // The interior, written over shifted slices so that it vectorises.
+                let n = w - 2;
+                let (ul, um, ur) = (&up[..n], &up[1..=n], &up[2..]);
+                let (ml, mr) = (&mid[..n], &mid[2..]);
+                let (dl, dm, dr) = (&dn[..n], &dn[1..=n], &dn[2..]);
+                for i in 0..n {
+                    ox[i + 1] = A * (ur[i] - ul[i]) + B * (mr[i] - ml[i]) + A * (dr[i] - dl[i]);
+                    oy[i + 1] = A * (dl[i] - ul[i]) + B * (dm[i] - um[i]) + A * (dr[i] - ur[i]);
+                }
+            }
+            if w > 1 {
+                edge(w - 1, ox, oy);
+            }
+        });
+    let size = img.size();
+    Ok((Image::new(size, gx)?, Image::new(size, gy)?))
+}
+
 impl LkPyramid {
-    /// Pads `img` and builds `max_level` levels above it with their gradients.
+    /// Builds `max_level` levels above `img`, pads every level by [`MARGIN`] pixels at the
+    /// coarsest level (`MARGIN << (max_level - l)` at level `l`, one padding in level-0 pixels)
+    /// and takes the Scharr gradients of the padded levels.
     ///
     /// # Errors
     /// An empty image.
@@ -83,24 +195,23 @@ impl LkPyramid {
                 1,
             ));
         }
-        let pad = MARGIN << max_level;
-        let mut levels = vec![pad_replicate(img, pad)?];
+        // The Gaussian pyramid of the image itself: smoothing the padding would cost more
+        // than the image (the level-0 padding is 96 pixels per side for 3 levels).
+        let mut raw = vec![img.clone()];
         for l in 1..=max_level {
-            let src = &levels[l - 1];
-            let size = ImageSize {
-                width: src.width().div_ceil(2),
-                height: src.height().div_ceil(2),
-            };
-            let mut dst = Image::from_size_val(size, 0.0f32)?;
-            pyrdown_f32(src, &mut dst)?;
-            levels.push(dst);
+            let src = &raw[l - 1];
+            raw.push(pyrdown(src)?);
         }
+        let pad = MARGIN << max_level;
+        let levels = raw
+            .iter()
+            .enumerate()
+            .map(|(l, lvl)| pad_replicate(lvl, pad >> l))
+            .collect::<Result<Vec<_>, _>>()?;
         let mut grad_x = Vec::with_capacity(levels.len());
         let mut grad_y = Vec::with_capacity(levels.len());
         for lvl in &levels {
-            let mut ix = Image::from_size_val(lvl.size(), 0.0f32)?;
-            let mut iy = Image::from_size_val(lvl.size(), 0.0f32)?;
-            scharr_spatial_gradient_float(lvl, &mut ix, &mut iy)?;
+            let (ix, iy) = scharr(lvl)?;
             grad_x.push(ix);
             grad_y.push(iy);
         }
@@ -128,8 +239,9 @@ impl LkPyramid {
 }
 
 /// Tracks `pts` (pixels of `from`'s unpadded image) into `to`, starting at `seeds` (pixels of
-/// `to`), with kornia's LK and `params` (its `max_level` and border mode are set from the
-/// pyramids). Returns kornia's result in unpadded pixels.
+/// `to`), with kornia's LK and `params` on the pyramids' levels up to `params.max_level` (at
+/// most the pyramids' own; the border mode is set here). Returns kornia's result in unpadded
+/// pixels.
 ///
 /// The pyramids are moved into kornia's precomputed structure for the call and moved back, so
 /// nothing is copied.
@@ -147,6 +259,16 @@ pub(crate) fn track(
     let shift =
         |p: &[[f32; 2]]| -> Vec<[f32; 2]> { p.iter().map(|q| [q[0] + off, q[1] + off]).collect() };
     let (p, s) = (shift(pts), shift(seeds));
+    // Levels above the one asked for are set aside (coordinates scale by 2 per level, so the
+    // lower levels alone are a consistent pyramid).
+    let keep = params.max_level.min(from.levels.len().saturating_sub(1)) + 1;
+    let split = |v: &mut Vec<Image<f32, 1>>| v.split_off(keep.min(v.len()));
+    let above = [
+        split(&mut from.levels),
+        split(&mut to.levels),
+        split(&mut from.grad_x),
+        split(&mut from.grad_y),
+    ];
     let pre = PyrLKPrecomputed {
         prev_pyr: std::mem::take(&mut from.levels),
         next_pyr: std::mem::take(&mut to.levels),
@@ -156,7 +278,7 @@ pub(crate) fn track(
     let params = PyrLKParams {
         max_level: pre.prev_pyr.len().saturating_sub(1),
         use_initial_flow: true,
-        border_mode: BorderMode::Clamp,
+        border_mode: BorderMode::Reject,
         ..params.clone()
     };
     let result = if from.pad == to.pad {
@@ -174,6 +296,11 @@ pub(crate) fn track(
     to.levels = pre.next_pyr;
     from.grad_x = pre.grad_x_pyr;
     from.grad_y = pre.grad_y_pyr;
+    let [a, b, c, d] = above;
+    from.levels.extend(a);
+    to.levels.extend(b);
+    from.grad_x.extend(c);
+    from.grad_y.extend(d);
     let mut r = result?;
     for q in &mut r.next_pts {
         q[0] -= off;
@@ -217,6 +344,65 @@ mod tests {
         assert_eq!(q[12], s[6]);
         assert_eq!(q[10 * 13], s[4 * 7]);
         assert_eq!(q[4 * 13 + 5], s[7 + 2]);
+    }
+
+    /// The pyramid levels are kornia's `pyrdown_f32`, borders and odd sides included.
+    #[test]
+    fn pyrdown_matches_kornia() {
+        use kornia_imgproc::pyramid::pyrdown_f32;
+        for (w, h) in [(37, 23), (40, 30), (5, 4), (3, 3), (2, 1), (1, 1)] {
+            let img = texture(w, h, 0.3, -1.1);
+            let ours = pyrdown(&img).unwrap();
+            let size = ImageSize {
+                width: w.div_ceil(2),
+                height: h.div_ceil(2),
+            };
+            let mut theirs = Image::from_size_val(size, 0.0f32).unwrap();
+            pyrdown_f32(&img, &mut theirs).unwrap();
+            assert_eq!(ours.size(), theirs.size());
+            for (a, b) in ours.as_slice().iter().zip(theirs.as_slice()) {
+                assert!((a - b).abs() < 1e-6, "{w}x{h}: {a} vs {b}");
+            }
+        }
+    }
+
+    /// The Scharr gradients are kornia's, borders included, on sizes down to 1x1.
+    #[test]
+    fn scharr_matches_kornia() {
+        use kornia_imgproc::filter::scharr_spatial_gradient_float;
+        for (w, h) in [(37, 23), (3, 2), (1, 1), (2, 5)] {
+            let img = texture(w, h, 0.3, -1.1);
+            let (ix, iy) = scharr(&img).unwrap();
+            let mut kx = Image::from_size_val(img.size(), 0.0f32).unwrap();
+            let mut ky = Image::from_size_val(img.size(), 0.0f32).unwrap();
+            scharr_spatial_gradient_float(&img, &mut kx, &mut ky).unwrap();
+            for (a, b) in ix.as_slice().iter().zip(kx.as_slice()) {
+                assert!((a - b).abs() < 1e-6, "{w}x{h}: Ix {a} vs {b}");
+            }
+            for (a, b) in iy.as_slice().iter().zip(ky.as_slice()) {
+                assert!((a - b).abs() < 1e-6, "{w}x{h}: Iy {a} vs {b}");
+            }
+        }
+    }
+
+    /// A point tracked out of the image is lost, and a point whose seed is far outside is
+    /// lost without sampling (the window leaves the padded level).
+    #[test]
+    fn a_track_that_leaves_the_image_is_lost() {
+        let (w, h) = (320, 240);
+        let a = texture(w, h, 0.0, 0.0);
+        let b = texture(w, h, 0.0, 0.0);
+        let mut pa = LkPyramid::new(&a, 3).unwrap();
+        let mut pb = LkPyramid::new(&b, 3).unwrap();
+        let pts = [[100.0f32, 100.0], [100.0, 100.0]];
+        let seeds = [[100.0f32, 100.0], [-400.0, 100.0]];
+        let params = PyrLKParams {
+            max_level: 3,
+            ..PyrLKParams::default()
+        };
+        let r = track(&mut pa, &mut pb, &pts, &seeds, &params).unwrap();
+        assert_eq!(r.status, vec![1, 0]);
+        assert!((r.next_pts[0][0] - 100.0).abs() < 0.05);
     }
 
     /// A known shift is recovered to 0.05 px inside and to 0.3 px at the border (where the

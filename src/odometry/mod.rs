@@ -12,6 +12,7 @@
 //! the camera barely moves and the pipeline chains `world_from_cur = world_from_ref · ref_from_cur`.
 
 mod bundle;
+mod fast_cells;
 mod geometric;
 #[cfg(feature = "learned")]
 mod learned;
@@ -122,4 +123,11 @@ pub trait Odometry: Send {
     /// [`OdometryError`] if the frame cannot be processed at all; tracking failures are not errors
     /// but estimates with [`ScaleSource::None`] and low information.
     fn track(&mut self, frame: &Frame) -> Result<Option<OdometryEstimate>, OdometryError>;
+
+    /// Time spent in each stage of the backend since it was created, in milliseconds, in
+    /// pipeline order (for profiles and benchmarks; empty for backends that do not time their
+    /// stages).
+    fn stage_ms(&self) -> Vec<(&'static str, f64)> {
+        Vec::new()
+    }
 }

@@ -204,6 +204,9 @@ pub struct SlamResult {
     /// ([`crate::odometry::ScaleSource::None`]: it held the pose because tracking failed or the
     /// camera did not move).
     pub odometry_held: usize,
+    /// The odometry backend's time per stage over the run, milliseconds
+    /// ([`Odometry::stage_ms`]).
+    pub odometry_stage_ms: Vec<(&'static str, f64)>,
 }
 
 impl SlamResult {
@@ -725,6 +728,7 @@ impl Slam {
             rejected_candidates: std::mem::take(&mut self.rejected_candidates),
             rejected_edges: std::mem::take(&mut self.rejected),
             odometry_held: self.frames.iter().filter(|f| f.held).count(),
+            odometry_stage_ms: self.odometry.stage_ms(),
         };
         for o in &mut self.observers {
             o.on_finish(&result);

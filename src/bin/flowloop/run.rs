@@ -429,6 +429,14 @@ pub fn run(a: Args) -> Result<()> {
             "seconds": seconds,
             "frames_per_second": n as f64 / seconds.max(1e-9),
         });
+        if !result.odometry_stage_ms.is_empty() {
+            j["odometry_ms_per_frame"] = result
+                .odometry_stage_ms
+                .iter()
+                .map(|(k, v)| (k.to_string(), (v / n.max(1) as f64).into()))
+                .collect::<serde_json::Map<_, _>>()
+                .into();
+        }
         if let Some(w) = &odometry_warning {
             j["warning"] = w.clone().into();
         }
@@ -457,6 +465,14 @@ pub fn run(a: Args) -> Result<()> {
             result.keyframes.len(),
             result.loop_closures.len()
         );
+        if !result.odometry_stage_ms.is_empty() {
+            let stages: Vec<String> = result
+                .odometry_stage_ms
+                .iter()
+                .map(|(k, v)| format!("{k} {:.1}", v / n.max(1) as f64))
+                .collect();
+            println!("odometry, ms per frame: {}", stages.join(", "));
+        }
         match &evals {
             Some(ev) if ev.sim3_failure.is_none() => println!(
                 "Sim(3) ATE: odometry only {:.4} m, after loop closure {:.4} m ({} poses)",
