@@ -591,6 +591,44 @@ fn without_shared_points_the_translation_comes_from_the_matched_map() {
     assert!(r.information[(6, 6)] > 1.0);
 }
 
+/// The caps on a loop's scale and length information (`min_scale_std`, `min_length_std`):
+/// with them the scale variance is at least 0.05^2 and the translation block's largest entry
+/// at most 1 / (0.05 |t|)^2, its shape unchanged; without them the noise-free pair states more.
+#[test]
+fn loop_scale_and_length_information_are_capped() {
+    let v = two_views(14, 20, 2.5);
+    let uncapped = VerifyParams {
+        min_scale_std: 0.0,
+        min_length_std: 0.0,
+        ..VerifyParams::default()
+    };
+    let free = verify_pair(&v.query, &v.matched, &uncapped).expect("uncapped");
+    let capped = verify_pair(&v.query, &v.matched, &VerifyParams::default()).expect("capped");
+    assert!(free.scale_measured && capped.scale_measured);
+    let len = capped.matched_from_query.translation.norm();
+    let length_cap = (0.05 * len).powi(2).recip();
+    let (fi, ci) = (&free.information, &capped.information);
+    assert!(fi[(6, 6)] > 400.0 && fi[(0, 0)] > length_cap, "{fi}");
+    assert!((ci[(6, 6)] - 400.0).abs() < 1e-9, "{ci}");
+    let top = (0..3).map(|i| ci[(i, i)]).fold(0.0, f64::max);
+    assert!(
+        (top - length_cap).abs() < 1e-9 * length_cap,
+        "{top} vs {length_cap}"
+    );
+    let f = ci[(0, 0)] / fi[(0, 0)];
+    for i in 0..3 {
+        for j in 0..3 {
+            assert!((ci[(i, j)] - f * fi[(i, j)]).abs() <= 1e-9 * fi[(i, j)].abs().max(1.0));
+        }
+        // Rotation untouched.
+        assert_eq!(ci[(i + 3, i + 3)], fi[(i + 3, i + 3)]);
+    }
+    assert_eq!(
+        capped.matched_from_query.translation,
+        free.matched_from_query.translation
+    );
+}
+
 #[test]
 fn rotation_only_loops_say_so_in_their_information() {
     let mut v = two_views(12, 20, 1.0);

@@ -111,6 +111,14 @@ pub struct VerifyParams {
     /// 4.23, 7.58 m without the cap, 1.55, 3.78, 3.78 m with it (0.03: 4.24 m, 0.1: 3.46 m on
     /// seed 0).
     pub min_scale_std: f64,
+    /// Smallest relative standard deviation of a loop's translation length that its
+    /// information may state, for the same reason: the length comes from the same two-view
+    /// depths as the scale, so the translation block is scaled down until its largest
+    /// diagonal entry is at most `1 / (min_length_std |t|)^2` (shape kept, so it stays
+    /// positive definite). 0: no cap. The default 0.05 was measured on the README's two-lap
+    /// demo over RANSAC seeds 0, 1, 2: loop-closed Sim(3) ATE 2.74, 10.39, 1.46 m without it,
+    /// 1.76, 7.46, 1.89 m with it.
+    pub min_length_std: f64,
     /// RANSAC seed.
     pub seed: u64,
 }
@@ -137,6 +145,7 @@ impl Default for VerifyParams {
             min_parallax_deg: 1.0,
             triangulation_px: 2.0,
             min_scale_std: 0.05,
+            min_length_std: 0.05,
             seed: 0,
         }
     }
@@ -750,6 +759,19 @@ pub fn verify_pair(
     if v.scale_measured && params.min_scale_std > 0.0 {
         let cap = params.min_scale_std.powi(2).recip();
         v.information[(6, 6)] = v.information[(6, 6)].min(cap);
+    }
+    let len = v.matched_from_query.translation.norm();
+    if params.min_length_std > 0.0 && len > 0.0 {
+        let cap = (params.min_length_std * len).powi(2).recip();
+        let top = (0..3).map(|i| v.information[(i, i)]).fold(0.0, f64::max);
+        if top > cap {
+            let f = cap / top;
+            for i in 0..3 {
+                for j in 0..3 {
+                    v.information[(i, j)] *= f;
+                }
+            }
+        }
     }
     Ok(v)
 }
