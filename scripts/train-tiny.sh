@@ -7,9 +7,12 @@
 # PHASE
 #   a  flow only: FlyingChairs-style layered pairs (displacements x0.6; rendered and
 #      photographic textures), flow loss alone
+#   a2 large displacements: phase A's pairs with the full displacement ranges (up to 20 % of
+#      the width), every second step at 320x240, so that motions of 4-8 cells of the 1/8 grid
+#      (FlyingChairs at 512x384 reaches 10) are trained; starts from phase A's weights
 #   b  flow on VO pairs too: valid pixels only (occluded / out of view dropped), ground truth
 #      beyond 64 px dropped, per-pair normalised loss; half layered pairs so A is not forgotten;
-#      starts from phase A's weights
+#      starts from phase A2's weights
 #   c  pose and place heads: the pose + place losses with detached head inputs (they cannot
 #      change the backbone), the flow loss keeps training the backbone; starts from phase B
 #
@@ -25,8 +28,8 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
-phase="${1:?usage: scripts/train-tiny.sh a|b|c STEPS [flags]}"
-steps="${2:?usage: scripts/train-tiny.sh a|b|c STEPS [flags]}"
+phase="${1:?usage: scripts/train-tiny.sh a|a2|b|c STEPS [flags]}"
+steps="${2:?usage: scripts/train-tiny.sh a|a2|b|c STEPS [flags]}"
 shift 2
 
 if [ -z "${DEVICE:-}" ]; then
@@ -63,8 +66,13 @@ case "$phase" in
     recipe=(--lr 6e-4 --warmup 300 --batch 0 --layered 4 --layered-scale 0.6 --layered-bank 512 --places 0
       --loss-weights 1,0,0 --isolate-heads "${photos[@]}")
     ;;
-  b)
+  a2)
     prev="$dir/phase-a.safetensors"
+    recipe=(--lr 3e-4 --warmup 100 --batch 0 --layered 4 --layered-scale 1.0 --layered-bank 512
+      --sizes 160x120,320x240 --places 0 --loss-weights 1,0,0 --isolate-heads "${photos[@]}")
+    ;;
+  b)
+    prev="$dir/phase-a2.safetensors"
     recipe=(--lr 3e-4 --warmup 100 --batch 2 --layered 2 --layered-scale 0.6 --layered-bank 512 --max-flow 64
       --normalised-flow-loss --places 0 --loss-weights 1,0,0 --isolate-heads --grayscale 0.3
       "${photos[@]}")
@@ -76,7 +84,7 @@ case "$phase" in
       --grayscale 0.3 "${photos[@]}")
     ;;
   *)
-    echo "unknown phase '$phase' (a, b or c)" >&2
+    echo "unknown phase '$phase' (a, a2, b or c)" >&2
     exit 2
     ;;
 esac
