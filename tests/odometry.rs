@@ -157,6 +157,34 @@ fn kitti_correspondences_match_inliers_and_parallax() {
         checked += 1;
     }
     assert_eq!(checked, 7);
+    // Every stage was timed, in pipeline order.
+    let stages = odo.stage_ms();
+    let names: Vec<&str> = stages.iter().map(|s| s.0).collect();
+    assert_eq!(
+        names,
+        [
+            "convert",
+            "pyramid",
+            "lk_forward",
+            "lk_backward",
+            "five_point",
+            "scale",
+            "detect"
+        ]
+    );
+    for (name, ms) in &stages {
+        assert!(ms.is_finite() && *ms >= 0.0, "{name}: {ms}");
+    }
+    for name in [
+        "pyramid",
+        "lk_forward",
+        "lk_backward",
+        "five_point",
+        "detect",
+    ] {
+        let ms = stages.iter().find(|s| s.0 == name).map_or(0.0, |s| s.1);
+        assert!(ms > 0.0, "{name} not timed");
+    }
 }
 
 /// Sim(3)-aligned KITTI drift and ATE of the geometric backend on a whole fixture, with the

@@ -126,9 +126,26 @@ pub struct GeometricOdometry {
     stage_ms: [f64; STAGES.len()],
 }
 
-/// The stages that [`GeometricOdometry`] times ([`Odometry::stage_ms`]): image conversion,
-/// pyramid and gradients, LK forward and backward, the 5-point RANSAC, the scale (and window),
-/// and corner detection.
+/// The stages that [`GeometricOdometry`] times ([`Odometry::stage_ms`]), in pipeline order.
+#[derive(Clone, Copy)]
+enum Stage {
+    /// Grey u8 and f32 images.
+    Convert,
+    /// The padded pyramid and its gradients.
+    Pyramid,
+    /// LK from the reference into the frame.
+    LkForward,
+    /// LK back, for the forward-backward check.
+    LkBackward,
+    /// The 5-point RANSAC.
+    FivePoint,
+    /// The step's scale (and the window).
+    Scale,
+    /// FAST corners for new tracks.
+    Detect,
+}
+
+/// The names of the [`Stage`]s, in their order.
 const STAGES: [&str; 7] = [
     "convert",
     "pyramid",
@@ -252,9 +269,9 @@ fn follow(
     let seeds: Vec<[f32; 2]> = tracks.iter().map(|t| t.last).collect();
     let mut t = std::time::Instant::now();
     let fwd = lk_track(reference, cur, &prev_pts, &seeds, &params).map_err(err)?;
-    lap(&mut lk_ms[0], &mut t);
+    lap(&mut lk_ms[0], &mut t); // Stage::LkForward
     let bwd = lk_track(cur, reference, &fwd.next_pts, &prev_pts, &params).map_err(err)?;
-    lap(&mut lk_ms[1], &mut t);
+    lap(&mut lk_ms[1], &mut t); // Stage::LkBackward
     let (w, h) = cur.image_size();
     let (w, h) = (w as f32, h as f32);
     let max_fb2 = cfg.max_forward_backward_px * cfg.max_forward_backward_px;
@@ -339,13 +356,13 @@ impl Odometry for GeometricOdometry {
         self.intrinsics = Some(k);
         let mut t = std::time::Instant::now();
         let (u8img, f32img) = Self::images(frame)?;
-        lap(&mut self.stage_ms[0], &mut t);
+        lap(&mut self.stage_ms[Stage::Convert as usize], &mut t);
         let mut pyramid =
             LkPyramid::new(&f32img, self.cfg.lk_levels).map_err(|e| OdometryError::Image {
                 index: frame.index,
                 message: e.to_string(),
             })?;
-        lap(&mut self.stage_ms[1], &mut t);
+        lap(&mut self.stage_ms[Stage::Pyramid as usize], &mut t);
         let Some(reference) = self.reference.as_mut() else {
             self.reference = Some(Reference {
                 index: frame.index,
@@ -353,7 +370,7 @@ impl Odometry for GeometricOdometry {
                 world_from_cam_gt: frame.world_from_cam,
             });
             self.replenish(&u8img);
-            lap(&mut self.stage_ms[6], &mut t);
+            lap(&mut self.stage_ms[Stage::Detect as usize], &mut t);
             if let Some(w) = self.window.as_mut() {
                 w.start(self.tracks.iter().map(|t| (t.id, normalized(&k, t.at_ref))));
             }
@@ -367,7 +384,7 @@ impl Odometry for GeometricOdometry {
             &mut reference.pyramid,
             &mut pyramid,
             frame.index,
-            &mut self.stage_ms[2..4],
+            &mut self.stage_ms[Stage::LkForward as usize..=Stage::LkBackward as usize],
         )?;
         t = std::time::Instant::now();
         let parallax = median(
@@ -434,7 +451,7 @@ impl Odometry for GeometricOdometry {
                 }));
             }
         };
-        lap(&mut self.stage_ms[4], &mut t);
+        lap(&mut self.stage_ms[Stage::FivePoint as usize], &mut t);
         let cur_from_ref_unit = two_view.cam2_from_cam1;
         let correspondences = correspondences(&followed, Some(&two_view.inliers));
 
@@ -506,7 +523,7 @@ impl Odometry for GeometricOdometry {
             .map(|(i, x)| (followed[*i].0.id, cur_from_ref.transform_point(&(x * step))))
             .collect();
 
-        lap(&mut self.stage_ms[5], &mut t);
+        lap(&mut self.stage_ms[Stage::Scale as usize], &mut t);
         // The frame becomes the reference; keep inlier tracks only.
         self.tracks = followed
             .iter()
@@ -525,7 +542,7 @@ impl Odometry for GeometricOdometry {
             world_from_cam_gt: frame.world_from_cam,
         });
         self.replenish(&u8img);
-        lap(&mut self.stage_ms[6], &mut t);
+        lap(&mut self.stage_ms[Stage::Detect as usize], &mut t);
 
         Ok(Some(OdometryEstimate {
             reference: ref_index,
