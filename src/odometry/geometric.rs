@@ -8,8 +8,9 @@
 //! 1. the tracks are followed from the reference into the frame with kornia's pyramidal LK,
 //!    seeded with their last position, and kept only if tracking back lands within
 //!    [`GeometricConfig::max_forward_backward_px`] of the start. Each frame's pyramid is built
-//!    once, on the image padded by its replicated border, so every 21x21 window takes kornia's
-//!    interior fast path (module `odometry::lk`);
+//!    once and every level padded by its replicated border, so every 21x21 window around a
+//!    point of the image takes kornia's interior fast path, and a track that leaves the image
+//!    is dropped (module `odometry::lk`);
 //! 2. if the median displacement is below [`GeometricConfig::min_parallax_px`] the camera has
 //!    not moved enough: the reference is kept and the frame gets the reference's pose;
 //! 3. otherwise `cur_from_ref` is estimated with the 5-point solver in RANSAC
@@ -22,8 +23,11 @@
 //!    sliding-window bundle adjustment then refines the step against the landmarks of the last
 //!    keyframes (module `odometry::window`);
 //! 5. the frame becomes the new reference; outliers are dropped and new corners are detected in
-//!    cells of a grid that hold no track (kornia's cell FAST), up to
-//!    [`GeometricConfig::max_features`].
+//!    cells of a grid that hold no track (kornia's cell FAST cascade, at one row scan per
+//!    threshold: module `odometry::fast_cells`), up to [`GeometricConfig::max_features`].
+//!
+//! [`Odometry::stage_ms`] reports the time of each stage (conversion, pyramid, LK forward and
+//! backward, 5-point, scale, detection).
 
 use super::lk::{LkPyramid, track as lk_track};
 use super::two_view::{TwoViewParams, relative_pose_5pt};
