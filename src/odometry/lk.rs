@@ -195,19 +195,18 @@ impl LkPyramid {
                 1,
             ));
         }
-        // The Gaussian pyramid of the image itself: smoothing the padding would cost more
-        // than the image (the level-0 padding is 96 pixels per side for 3 levels).
-        let mut raw = vec![img.clone()];
-        for l in 1..=max_level {
-            let src = &raw[l - 1];
-            raw.push(pyrdown(src)?);
-        }
+        // Each level is smoothed from the unpadded level below it, then padded: smoothing
+        // the padding would cost more than the image (96 pixels per side at level 0 for 3
+        // levels).
         let pad = MARGIN << max_level;
-        let levels = raw
-            .iter()
-            .enumerate()
-            .map(|(l, lvl)| pad_replicate(lvl, pad >> l))
-            .collect::<Result<Vec<_>, _>>()?;
+        let mut levels = Vec::with_capacity(max_level + 1);
+        levels.push(pad_replicate(img, pad)?);
+        let mut below: Option<Image<f32, 1>> = None;
+        for l in 1..=max_level {
+            let next = pyrdown(below.as_ref().unwrap_or(img))?;
+            levels.push(pad_replicate(&next, pad >> l)?);
+            below = Some(next);
+        }
         let mut grad_x = Vec::with_capacity(levels.len());
         let mut grad_y = Vec::with_capacity(levels.len());
         for lvl in &levels {
@@ -239,9 +238,8 @@ impl LkPyramid {
 }
 
 /// Tracks `pts` (pixels of `from`'s unpadded image) into `to`, starting at `seeds` (pixels of
-/// `to`), with kornia's LK and `params` on the pyramids' levels up to `params.max_level` (at
-/// most the pyramids' own; the border mode is set here). Returns kornia's result in unpadded
-/// pixels.
+/// `to`), with kornia's LK and `params` (its `max_level` and border mode are set from the
+/// pyramids). Returns kornia's result in unpadded pixels.
 ///
 /// The pyramids are moved into kornia's precomputed structure for the call and moved back, so
 /// nothing is copied.
@@ -259,16 +257,6 @@ pub(crate) fn track(
     let shift =
         |p: &[[f32; 2]]| -> Vec<[f32; 2]> { p.iter().map(|q| [q[0] + off, q[1] + off]).collect() };
     let (p, s) = (shift(pts), shift(seeds));
-    // Levels above the one asked for are set aside (coordinates scale by 2 per level, so the
-    // lower levels alone are a consistent pyramid).
-    let keep = params.max_level.min(from.levels.len().saturating_sub(1)) + 1;
-    let split = |v: &mut Vec<Image<f32, 1>>| v.split_off(keep.min(v.len()));
-    let above = [
-        split(&mut from.levels),
-        split(&mut to.levels),
-        split(&mut from.grad_x),
-        split(&mut from.grad_y),
-    ];
     let pre = PyrLKPrecomputed {
         prev_pyr: std::mem::take(&mut from.levels),
         next_pyr: std::mem::take(&mut to.levels),
@@ -296,11 +284,6 @@ pub(crate) fn track(
     to.levels = pre.next_pyr;
     from.grad_x = pre.grad_x_pyr;
     from.grad_y = pre.grad_y_pyr;
-    let [a, b, c, d] = above;
-    from.levels.extend(a);
-    to.levels.extend(b);
-    from.grad_x.extend(c);
-    from.grad_y.extend(d);
     let mut r = result?;
     for q in &mut r.next_pts {
         q[0] -= off;
