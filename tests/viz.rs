@@ -22,6 +22,7 @@
 mod common;
 
 use common::{shared_data, tempdir};
+use flowloop::eval::{LoopCriteria, evaluate_loops};
 use flowloop::formats::FlowField;
 use flowloop::geometry::{Mat3, Mat7, Se3, Sim3, Vec3};
 use flowloop::input::{Frame, KittiSequence};
@@ -396,9 +397,17 @@ fn kitti_recording_holds_every_readme_entity_with_the_pipelines_values() {
     let rrd = dir.path().join("kitti.rrd");
     // Images (and so tracks) every frame, so that each estimate's tracks can be checked; the
     // trajectories at every keyframe, so that each graph optimisation is shown at its frame.
+    // Loops are judged by a stricter rule than the oracle's (9 m), so that some of its loops
+    // count as wrong.
+    let loop_criteria = LoopCriteria {
+        max_distance_m: 7.5,
+        max_angle_deg: 30.0,
+        min_frame_gap: 8,
+    };
     let opts = RerunOptions {
         images_every: 1,
         trajectory_every: 1,
+        loop_criteria,
         ..RerunOptions::default()
     };
     let (observer, handle) = RerunObserver::new(RerunSink::File(rrd.clone()), opts).unwrap();
@@ -449,6 +458,8 @@ fn kitti_recording_holds_every_readme_entity_with_the_pipelines_values() {
             paths::ATE,
             paths::LOOP_COUNT,
             paths::KEYFRAME_COUNT,
+            paths::LOOP_PRECISION,
+            paths::LOOP_RECALL,
         ],
     );
     assert_eq!(s["sdk_version"], "0.36.3");
@@ -466,7 +477,7 @@ fn kitti_recording_holds_every_readme_entity_with_the_pipelines_values() {
 
     // Every view of the blueprint shows data of this run, and the run has every view.
     let views = assert_views_have_data(&s);
-    assert_eq!(views.len(), 13, "{views:?}");
+    assert_eq!(views.len(), 14, "{views:?}");
 
     // Every entity path of the README is in the recording.
     let entities = s["entities"].as_object().unwrap();
@@ -590,6 +601,33 @@ fn kitti_recording_holds_every_readme_entity_with_the_pipelines_values() {
     assert_eq!(count, loops as f64);
     let kf_count = f64s(&rows(&s, paths::KEYFRAME_COUNT).last().unwrap()["Scalars:scalars"])[0];
     assert_eq!(kf_count, keyframes as f64);
+
+    // Precision and recall at the last keyframe = the evaluation of the whole run.
+    let gt_poses = result.ground_truth.as_ref().unwrap().poses().to_vec();
+    let loops_qm: Vec<(usize, usize)> = result
+        .loop_closures
+        .iter()
+        .map(|l| (l.query, l.matched))
+        .collect();
+    let rejected_qm: Vec<(usize, usize)> = result
+        .rejected_candidates
+        .iter()
+        .map(|c| (c.query, c.matched))
+        .collect();
+    let eval = evaluate_loops(
+        &gt_poses,
+        &result.keyframes,
+        &loops_qm,
+        &rejected_qm,
+        &loop_criteria,
+    )
+    .unwrap();
+    eprintln!("{eval}");
+    let last_scalar = |p: &str| f64s(&rows(&s, p).last().unwrap()["Scalars:scalars"])[0];
+    let (precision, recall) = (eval.precision.unwrap(), eval.recall.unwrap());
+    assert!(eval.correct >= 1 && eval.revisits >= 1, "{eval}");
+    assert!((last_scalar(paths::LOOP_PRECISION) - precision).abs() < 1e-12);
+    assert!((last_scalar(paths::LOOP_RECALL) - recall).abs() < 1e-12);
 
     // Similarity matrix: keyframes x keyframes cosine similarities of the loop closer's
     // descriptors.

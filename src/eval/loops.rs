@@ -46,10 +46,14 @@ impl Default for LoopCriteria {
 impl LoopCriteria {
     /// True if frames `a` and `b` (indices into `gt`, `world_from_cam`) show the same place.
     fn same_place(&self, gt: &[Se3], a: usize, b: usize) -> bool {
+        self.same_place_poses((a, &gt[a]), (b, &gt[b]))
+    }
+
+    /// True if frames `a` and `b` (frame index, true `world_from_cam`) show the same place.
+    fn same_place_poses(&self, (a, pa): (usize, &Se3), (b, pb): (usize, &Se3)) -> bool {
         if a.abs_diff(b) < self.min_frame_gap {
             return false;
         }
-        let (pa, pb) = (&gt[a], &gt[b]);
         let axis = |p: &Se3| p.rotation * Vec3::z();
         let cos = axis(pa).dot(&axis(pb)).clamp(-1.0, 1.0);
         (pa.translation - pb.translation).norm() <= self.max_distance_m
@@ -195,6 +199,120 @@ pub fn evaluate_loops(
     })
 }
 
+/// [`evaluate_loops`] as a run goes, for plots of precision and recall over time: the
+/// keyframes arrive in order, each with its true pose and the frames of the loops and of the
+/// rejected candidates whose query it is. After each keyframe, [`Self::evaluation`] equals
+/// `evaluate_loops` over the keyframes so far (at O(keyframes) per keyframe).
+#[derive(Clone, Debug)]
+pub struct RunningLoopEvaluation {
+    criteria: LoopCriteria,
+    /// Frame index and true `world_from_cam` of the keyframes so far.
+    keyframes: Vec<(usize, Se3)>,
+    accepted: usize,
+    correct: usize,
+    wrong: Vec<(usize, usize)>,
+    revisits: usize,
+    revisits_closed: usize,
+    revisits_rejected: usize,
+}
+
+impl RunningLoopEvaluation {
+    /// An empty run judged by `criteria`.
+    pub fn new(criteria: LoopCriteria) -> Self {
+        Self {
+            criteria,
+            keyframes: Vec::new(),
+            accepted: 0,
+            correct: 0,
+            wrong: Vec::new(),
+            revisits: 0,
+            revisits_closed: 0,
+            revisits_rejected: 0,
+        }
+    }
+
+    /// Adds keyframe `frame` with its true pose `world_from_cam`, the matched frames of the
+    /// loops accepted for it (`loops`) and of the candidates verification rejected for it
+    /// (`rejected`).
+    ///
+    /// # Errors
+    /// [`EvalError::Mismatch`] if frames do not increase or a matched frame is not an earlier
+    /// keyframe; the evaluation is then unchanged.
+    pub fn push_keyframe(
+        &mut self,
+        frame: usize,
+        world_from_cam: Se3,
+        loops: &[usize],
+        rejected: &[usize],
+    ) -> Result<(), EvalError> {
+        if let Some(&(last, _)) = self.keyframes.last()
+            && frame <= last
+        {
+            return Err(EvalError::Mismatch(format!(
+                "keyframe {frame} does not follow keyframe {last}"
+            )));
+        }
+        let pose_of = |m: usize| {
+            self.keyframes
+                .binary_search_by_key(&m, |k| k.0)
+                .map(|i| &self.keyframes[i].1)
+                .map_err(|_| {
+                    EvalError::Mismatch(format!(
+                        "frame {m}, matched by keyframe {frame}, is not an earlier keyframe"
+                    ))
+                })
+        };
+        let same = |m: usize| -> Result<bool, EvalError> {
+            Ok(self
+                .criteria
+                .same_place_poses((frame, &world_from_cam), (m, pose_of(m)?)))
+        };
+        let loops_right: Vec<bool> = loops.iter().map(|&m| same(m)).collect::<Result<_, _>>()?;
+        let rejected_right = rejected
+            .iter()
+            .map(|&m| same(m))
+            .collect::<Result<Vec<bool>, _>>()?;
+        let revisit = self.keyframes.iter().any(|(m, p)| {
+            self.criteria
+                .same_place_poses((frame, &world_from_cam), (*m, p))
+        });
+        self.accepted += loops.len();
+        for (&m, &right) in loops.iter().zip(&loops_right) {
+            if right {
+                self.correct += 1;
+            } else {
+                self.wrong.push((frame, m));
+            }
+        }
+        if revisit {
+            self.revisits += 1;
+            if loops_right.contains(&true) {
+                self.revisits_closed += 1;
+            } else if rejected_right.contains(&true) {
+                self.revisits_rejected += 1;
+            }
+        }
+        self.keyframes.push((frame, world_from_cam));
+        Ok(())
+    }
+
+    /// Precision and recall over the keyframes so far.
+    pub fn evaluation(&self) -> LoopEvaluation {
+        let ratio = |a: usize, b: usize| (b > 0).then(|| a as f64 / b as f64);
+        LoopEvaluation {
+            criteria: self.criteria,
+            accepted: self.accepted,
+            correct: self.correct,
+            precision: ratio(self.correct, self.accepted),
+            revisits: self.revisits,
+            revisits_closed: self.revisits_closed,
+            recall: ratio(self.revisits_closed, self.revisits),
+            revisits_rejected: self.revisits_rejected,
+            wrong: self.wrong.clone(),
+        }
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -257,6 +375,40 @@ mod tests {
             ),
             "{e}"
         );
+    }
+
+    #[test]
+    fn the_running_evaluation_equals_the_evaluation_of_the_keyframes_so_far() {
+        let gt = out_and_back();
+        let keyframes: Vec<usize> = (0..40).step_by(3).collect();
+        let loops = [(33, 6), (36, 0), (21, 18), (39, 27)];
+        let rejected = [(30, 9), (39, 27)];
+        let mut running = RunningLoopEvaluation::new(criteria());
+        assert_eq!(running.evaluation().precision, None);
+        for (i, &k) in keyframes.iter().enumerate() {
+            let of = |pairs: &[(usize, usize)]| -> Vec<usize> {
+                pairs.iter().filter(|p| p.0 == k).map(|p| p.1).collect()
+            };
+            running
+                .push_keyframe(k, gt[k], &of(&loops), &of(&rejected))
+                .unwrap();
+            let so_far = &keyframes[..=i];
+            let on = |pairs: &[(usize, usize)]| -> Vec<(usize, usize)> {
+                pairs.iter().filter(|p| p.0 <= k).copied().collect()
+            };
+            let batch = evaluate_loops(&gt, so_far, &on(&loops), &on(&rejected), &criteria());
+            assert_eq!(running.evaluation(), batch.unwrap(), "after keyframe {k}");
+        }
+        assert_eq!(running.evaluation().precision, Some(0.5));
+        assert_eq!(running.evaluation().recall, Some(0.5));
+        // A match that is not an earlier keyframe, or a keyframe out of order, is refused and
+        // changes nothing.
+        let before = running.evaluation();
+        let e = running.push_keyframe(45, gt[0], &[7], &[]).unwrap_err();
+        assert!(e.to_string().contains("frame 7"), "{e}");
+        let e = running.push_keyframe(39, gt[0], &[], &[]).unwrap_err();
+        assert!(e.to_string().contains("keyframe 39"), "{e}");
+        assert_eq!(running.evaluation(), before);
     }
 
     #[test]

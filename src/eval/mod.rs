@@ -31,7 +31,7 @@ pub mod tartan;
 
 pub use self::align::{Alignment, AlignmentTransform, Umeyama, align, umeyama};
 pub use self::io::{Association, PoseSeries, associate, detect_format, pair_up, read_poses};
-pub use self::loops::{LoopCriteria, LoopEvaluation, evaluate_loops};
+pub use self::loops::{LoopCriteria, LoopEvaluation, RunningLoopEvaluation, evaluate_loops};
 pub use self::metrics::{
     DeltaUnit, ErrorSeries, KITTI_LENGTHS, KITTI_STEP, KittiDrift, LengthDrift, RpeOptions,
     RpeRelation, Segment, Stats, ape_translation, kitti_drift, rpe, rpe_pairs, segment_errors,

@@ -332,6 +332,13 @@ pub fn review_layout(contents: &RunContents, bounds: Option<&SceneBounds>) -> La
     if c.loop_closer {
         plots.push(plot("accepted loops", vec![paths::LOOP_COUNT], false));
     }
+    if c.loop_closer && c.ground_truth {
+        plots.push(plot(
+            "loops vs ground truth",
+            vec![paths::LOOP_PRECISION, paths::LOOP_RECALL],
+            true,
+        ));
+    }
     if c.loops {
         plots.push(plot("loop score (cosine)", vec![paths::LOOP_SCORE], false));
     }

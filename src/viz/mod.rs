@@ -12,7 +12,8 @@
 //! - Each frame: the camera pose (`world/camera`, `Transform3D` world_from_cam), its position on
 //!   the top-down map (`map/camera`) and scalars: the Sim(3)-aligned RMS ATE so far
 //!   ([`RunningSim3Ate`]), milliseconds per stage, keyframe and loop counts, inliers and
-//!   parallax. Scalars are buffered and sent as columns ([`rerun::RecordingStream::send_columns`])
+//!   parallax; with ground truth and a loop closer, at each keyframe the precision and recall
+//!   of the loops so far ([`crate::eval::RunningLoopEvaluation`]). Scalars are buffered and sent as columns ([`rerun::RecordingStream::send_columns`])
 //!   every [`RerunOptions::scalar_batch`] frames and at the end.
 //! - Every [`RerunOptions::images_every`] frames: the image (`world/camera/image`, `Pinhole` +
 //!   JPEG-encoded image, downscaled so that its longer side is at most
@@ -137,6 +138,8 @@ pub struct RerunOptions {
     pub max_similarity_side: usize,
     /// How long [`RerunHandle::finish`] waits for a streaming sink, seconds.
     pub flush_timeout_s: f64,
+    /// When a loop is right, for the precision and recall plot (the criteria of `--eval`).
+    pub loop_criteria: crate::eval::LoopCriteria,
 }
 
 impl Default for RerunOptions {
@@ -152,6 +155,7 @@ impl Default for RerunOptions {
             similarity_every: 10,
             max_similarity_side: 128,
             flush_timeout_s: 10.0,
+            loop_criteria: crate::eval::LoopCriteria::default(),
         }
     }
 }
@@ -207,6 +211,12 @@ pub mod paths {
     pub const PARALLAX: &str = "plots/odometry/parallax_px";
     /// Retrieval score of each accepted loop: `Scalars`.
     pub const LOOP_SCORE: &str = "plots/place/loop_score";
+    /// Precision of the loops accepted so far against the ground truth
+    /// ([`crate::eval::RunningLoopEvaluation`] by [`super::RerunOptions::loop_criteria`]), from
+    /// the first accepted loop: `Scalars`.
+    pub const LOOP_PRECISION: &str = "plots/loops/precision";
+    /// Recall of the true revisits so far, from the first revisit: `Scalars`.
+    pub const LOOP_RECALL: &str = "plots/loops/recall";
     /// Root of the top-down map (the origin of the map view; nothing is logged here): the
     /// ground plane of the first camera, metres, `x` its right and `y` its backward direction
     /// (so that its forward direction is up on the screen).
@@ -232,7 +242,7 @@ pub mod paths {
     pub const ON_DEMAND: [&str; 3] = [KEYFRAMES, LOOP_EDGES, MAP_LOOP_EDGES];
 
     /// Every path above that is logged (all but [`MAP`]).
-    pub const ALL: [&str; 30] = [
+    pub const ALL: [&str; 32] = [
         WORLD,
         CAMERA,
         IMAGE,
@@ -256,6 +266,8 @@ pub mod paths {
         INLIERS,
         PARALLAX,
         LOOP_SCORE,
+        LOOP_PRECISION,
+        LOOP_RECALL,
         MAP_ESTIMATED,
         MAP_GROUND_TRUTH,
         MAP_ODOMETRY,

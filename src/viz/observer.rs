@@ -4,6 +4,7 @@ use super::blueprint::{RunContents, SceneBounds, review_layout, send_blueprint};
 use super::color::FlowColorWheel;
 use super::convert::{pinhole, vec3};
 use super::{RerunOptions, RerunSink, RunningSim3Ate, VizError, paths};
+use crate::eval::RunningLoopEvaluation;
 use crate::geometry::{PinholeIntrinsics, Se3, Sim3, Trajectory, Vec3};
 use crate::input::{Frame, FrameImage};
 use crate::odometry::OdometryEstimate;
@@ -39,6 +40,12 @@ const TIMING_SERIES: [(&str, &str, [u8; 3]); 4] = [
     (paths::PLACE_MS, "place recognition", [255, 170, 40]),
     (paths::GRAPH_MS, "pose graph", [0, 210, 120]),
     (paths::TOTAL_MS, "total", [230, 230, 230]),
+];
+
+/// The series of the loop evaluation plot: entity, name, colour.
+const LOOP_SERIES: [(&str, &str, [u8; 3]); 2] = [
+    (paths::LOOP_PRECISION, "precision", [0, 210, 120]),
+    (paths::LOOP_RECALL, "recall", [255, 170, 40]),
 ];
 
 /// The ground-truth positions `gt` in the run's frame: mapped by the similarity (Umeyama) that
@@ -159,6 +166,8 @@ pub struct RerunObserver {
     /// The map's legend is logged (the end of a saved run): tracks are then unlabelled.
     legend: bool,
     ate: RunningSim3Ate,
+    /// Loops against the ground truth so far (with ground truth and a loop closer).
+    loop_eval: Option<RunningLoopEvaluation>,
     /// Unit descriptors of the keyframes that have one, in keyframe order.
     descriptors: Vec<Vec<f32>>,
     /// Lower triangle of the cosine similarity matrix of `descriptors` (row `i` has `i + 1`
@@ -237,6 +246,7 @@ impl RerunObserver {
             map: None,
             legend: false,
             ate: RunningSim3Ate::new(),
+            loop_eval: None,
             descriptors: Vec::new(),
             similarity: Vec::new(),
             descriptors_since_log: 0,
@@ -255,17 +265,22 @@ impl RerunObserver {
         ) {
             this.fail(paths::WORLD, e.to_string());
         }
-        for (entity, name, c) in TIMING_SERIES {
-            if let Err(e) = this.rec.log_static(
+        this.name_series(&TIMING_SERIES);
+        (this, handle)
+    }
+
+    /// Names and colours the scalar series `series` (entity, name, colour) for plot legends.
+    fn name_series(&self, series: &[(&str, &str, [u8; 3])]) {
+        for &(entity, name, c) in series {
+            if let Err(e) = self.rec.log_static(
                 entity,
                 &rerun::SeriesLines::new()
                     .with_names([name])
                     .with_colors([color(c)]),
             ) {
-                this.fail(entity, e.to_string());
+                self.fail(entity, e.to_string());
             }
         }
-        (this, handle)
     }
 
     /// Keeps the first error for [`RerunHandle::finish`].
@@ -796,6 +811,31 @@ impl RerunObserver {
     }
 }
 
+impl RerunObserver {
+    /// Adds the keyframe `out` to the loop evaluation and logs the precision and recall so far
+    /// (once they are defined). A keyframe without ground truth is left out.
+    fn evaluate_loops(&mut self, out: &FrameOutput) {
+        let (Some(eval), Some(gt)) = (self.loop_eval.as_mut(), out.ground_truth) else {
+            return;
+        };
+        let loops: Vec<usize> = out.loop_closures.iter().map(|l| l.matched).collect();
+        let rejected: Vec<usize> = out.rejected_candidates.iter().map(|c| c.matched).collect();
+        if let Err(e) = eval.push_keyframe(out.index, gt, &loops, &rejected) {
+            // A match to a keyframe that had no ground truth: the evaluation stops.
+            self.event(format!("loop evaluation stopped: {e}"));
+            self.loop_eval = None;
+            return;
+        }
+        let e = eval.evaluation();
+        if let Some(p) = e.precision {
+            self.scalar(paths::LOOP_PRECISION, p);
+        }
+        if let Some(r) = e.recall {
+            self.scalar(paths::LOOP_RECALL, r);
+        }
+    }
+}
+
 impl Observer for RerunObserver {
     fn on_frame(&mut self, frame: &Frame, out: &FrameOutput, slam: &Slam) {
         let first = self.frame_indices.is_empty();
@@ -806,6 +846,10 @@ impl Observer for RerunObserver {
             self.contents.ground_truth = out.ground_truth.is_some();
             self.contents.loop_closer = slam.has_loop_closer();
             self.contents.images = self.opts.images_every > 0;
+            if self.contents.ground_truth && self.contents.loop_closer {
+                self.loop_eval = Some(RunningLoopEvaluation::new(self.opts.loop_criteria));
+                self.name_series(&LOOP_SERIES);
+            }
             if self.streaming {
                 // Loops and rejections cannot be known in advance.
                 self.contents.loops = self.contents.loop_closer;
@@ -919,6 +963,9 @@ impl Observer for RerunObserver {
                 "loop: frame {} matched {} (score {:.3}, {} inliers, scale {:.3})",
                 l.query, l.matched, l.score, l.inliers, l.matched_from_query.scale
             ));
+        }
+        if out.is_keyframe {
+            self.evaluate_loops(out);
         }
         if !out.rejected_candidates.is_empty() {
             self.contents.rejections = true;
