@@ -227,10 +227,12 @@ fn drift_and_ate(fixture: &str, frames: usize, seed: u64) -> (f64, f64, f64) {
 
 /// KITTI 07 frames 0-499 (329 m of real driving, lossy video), no ground-truth scale, the
 /// median over RANSAC seeds 0-4: one seed is one draw of a chaotic scale chain (over seeds
-/// 0-19, t_rel ran from 3.9 % to 49 %, median 12.1 %). Measured (release build, the commit
-/// that added the median): t_rel 12.06 %, r_rel 1.66 deg/100 m, Sim(3) ATE 9.16 m (medians;
-/// OpenCV LK + 5-point with unit steps: 8.61 %, 6.96 m in `benches/vo_vs_opencv.sh`). Bounds:
-/// the measured medians plus about 20 %.
+/// 0-19, t_rel ran from 3.9 % to 49 %, median 12.1 %). Measured (release build): t_rel
+/// 14.43 %, r_rel 1.66 deg/100 m, Sim(3) ATE 10.63 m (medians; OpenCV LK + 5-point with unit
+/// steps: 8.61 %, 6.96 m in `benches/vo_vs_opencv.sh`). Bounds: the measured medians plus about
+/// 20 %. (The commit that added the median measured 12.06 % and 9.16 m; since a step without
+/// points carries the last length instead of restarting the unit at 1, seed 3 draws 21.2 %
+/// instead of 11.4 %, the other seeds within 0.03 %.)
 #[test]
 #[ignore = "5 x 500 frames: run in release (cargo test --release --test odometry -- --ignored)"]
 fn kitti_07_drift_stays_below_the_measured_bounds() {
@@ -247,7 +249,7 @@ fn kitti_07_drift_stays_below_the_measured_bounds() {
     let ate = median(&mut runs, |r| r.2);
     eprintln!("KITTI 07, seeds 0-4: {runs:.2?}");
     eprintln!("medians: t_rel {t_rel:.2} %, r_rel {r_rel:.2} deg/100 m, Sim(3) ATE {ate:.2} m");
-    assert!(t_rel < 14.5, "median t_rel {t_rel} %");
+    assert!(t_rel < 17.5, "median t_rel {t_rel} %");
     assert!(r_rel < 2.0, "median r_rel {r_rel} deg/100 m");
-    assert!(ate < 11.0, "median ATE {ate} m");
+    assert!(ate < 13.0, "median ATE {ate} m");
 }

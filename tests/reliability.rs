@@ -221,6 +221,7 @@ fn a_run_held_at_the_first_pose_is_evaluated_unaligned() {
         rejected_candidates: Vec::new(),
         rejected_edges: Vec::new(),
         odometry_held: 9,
+        odometry_lost: 0,
         odometry_stage_ms: Vec::new(),
     };
     let ev = evaluate_run(&result).unwrap().unwrap();
@@ -249,7 +250,11 @@ fn a_run_held_at_the_first_pose_is_evaluated_unaligned() {
     );
 }
 
-/// The degenerate command: it must not abort in Umeyama, and must say what happened.
+/// The degenerate command (3.9 m per frame at 320x240, beyond what the LK pyramid
+/// reaches on many frames): it must not abort in Umeyama, must say on how many frames the
+/// tracking was lost, and must not end with a constant trajectory. Before the odometry restarted
+/// on lost frames it held the first pose on 99 of 100 frames (Sim(3) alignment impossible,
+/// unaligned error 86.2 m); now the odometry-only Sim(3) ATE is 35.7 m over the 389.7 m route.
 #[test]
 fn degenerate_synthetic_run_reports_in_the_users_terms() {
     let dir = common::tempdir();
@@ -276,9 +281,18 @@ fn degenerate_synthetic_run_reports_in_the_users_terms() {
     assert!(stdout.contains("100 frames in"), "{stdout}");
     assert!(stdout.contains("ATE"), "{stdout}\n{stderr}");
     assert!(
-        !stderr.contains("Umeyama alignment is not possible\n"),
+        !stderr.contains("Umeyama alignment is not possible"),
         "{stderr}"
     );
+    assert!(stdout.contains("odometry: tracking lost on "), "{stdout}");
+    // Sim(3) ATE of the odometry below 20 % of the 389.7 m route (measured: 9.2 %).
+    let ate: f64 = stdout
+        .split("odometry only ")
+        .nth(1)
+        .and_then(|r| r.split(" m").next())
+        .and_then(|v| v.parse().ok())
+        .unwrap_or_else(|| panic!("no Sim(3) ATE in {stdout}"));
+    assert!(ate < 0.2 * 389.7, "odometry-only ATE {ate} m");
     assert_eq!(
         read_kitti_poses(&dir.path().join("out/t.txt"))
             .unwrap()

@@ -143,8 +143,9 @@ fn synth_recording(backend: &str, entities: &[&str]) -> Value {
 }
 
 /// The view names `review_layout` gives a short synthetic run with ground truth, the raw
-/// closer's descriptors, no loop and images.
-fn expected_views(dense_flow: bool) -> Vec<String> {
+/// closer's descriptors, no loop and images (and the event log when the odometry lost the
+/// tracking).
+fn expected_views(dense_flow: bool, odometry_lost: bool) -> Vec<String> {
     let contents = RunContents {
         ground_truth: true,
         dense_flow,
@@ -153,6 +154,7 @@ fn expected_views(dense_flow: bool) -> Vec<String> {
         loops: false,
         rejections: false,
         images: true,
+        odometry_lost,
     };
     review_layout(&contents, None)
         .views()
@@ -854,7 +856,9 @@ fn blueprint_views_have_data_with_the_geometric_backend() {
     let s = synth_recording("geometric", &[paths::CAMERA]);
     assert_eq!(s["blueprints"], 1);
     let views = assert_views_have_data(&s);
-    assert_eq!(views, expected_views(false));
+    // A whole lap in 30 frames at 160x120 moves 13 m per frame: the geometric odometry loses
+    // the tracking on every frame, and the event log says so.
+    assert_eq!(views, expected_views(false, true));
     assert!(!views.iter().any(|v| v == "dense flow"), "{views:?}");
     assert!(!s["entities"].as_object().unwrap().contains_key(paths::FLOW));
     assert_eq!(rows(&s, paths::CAMERA).len(), 30);
@@ -865,7 +869,7 @@ fn blueprint_views_have_data_with_the_learned_backend() {
     let s = synth_recording("learned", &[paths::CAMERA, paths::FLOW]);
     assert_eq!(s["blueprints"], 1);
     let views = assert_views_have_data(&s);
-    assert_eq!(views, expected_views(true));
+    assert_eq!(views, expected_views(true, false));
     // Dense flow on every frame with an estimate (all but the first), images every frame.
     assert_eq!(rows(&s, paths::FLOW).len(), 29);
 }

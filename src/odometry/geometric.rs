@@ -11,7 +11,11 @@
 //!    once and every level padded by its replicated border, so every 21x21 window around a
 //!    point of the image takes kornia's interior fast path, and a track that leaves the image
 //!    is dropped (module `odometry::lk`);
-//! 2. if the median displacement is below [`GeometricConfig::min_parallax_px`] the camera has
+//! 2. if fewer than [`GeometricConfig::min_inliers`] tracks survive, the tracking is lost
+//!    (a motion too large for the pyramid, a blank or new view): the frame gets the last
+//!    step's motion ([`ScaleSource::Predicted`], constant velocity) and becomes a fresh
+//!    reference with new corners, and the scale chain goes on from the last step's length;
+//!    if the median displacement is below [`GeometricConfig::min_parallax_px`] the camera has
 //!    not moved enough: the reference is kept and the frame gets the reference's pose;
 //! 3. otherwise `cur_from_ref` is estimated with the 5-point solver in RANSAC
 //!    ([`relative_pose_5pt`]) and the inliers are triangulated with a unit baseline;
@@ -124,6 +128,11 @@ pub struct GeometricOdometry {
     /// 3-D points of tracks, in the reference camera frame at the chain's scale.
     points: HashMap<u64, Vec3>,
     last_step: f64,
+    /// A step's length has been measured: the chain's unit is defined.
+    unit_defined: bool,
+    /// `ref_from_cur` of the last measured step, the prediction for a frame on which the
+    /// tracking is lost.
+    last_motion: Se3,
     next_id: u64,
     window: Option<Window>,
     /// Milliseconds per stage so far, in the order of [`STAGES`].
@@ -176,6 +185,8 @@ impl GeometricOdometry {
             tracks: Vec::new(),
             points: HashMap::new(),
             last_step: 1.0,
+            unit_defined: false,
+            last_motion: Se3::identity(),
             next_id: 0,
             window: (cfg.window_keyframes > 0)
                 .then(|| Window::new(cfg.window_keyframes, cfg.window_huber_px)),
@@ -210,6 +221,28 @@ impl GeometricOdometry {
     }
 
     /// Detects corners in grid cells that hold no track, up to the feature budget.
+    /// Makes `frame` the reference with fresh corners and no 3-D points (the first frame, and
+    /// a frame on which the tracking was lost); the window restarts from it.
+    fn restart(
+        &mut self,
+        frame: &Frame,
+        pyramid: LkPyramid,
+        img: &Image<u8, 1>,
+        k: &PinholeIntrinsics,
+    ) {
+        self.reference = Some(Reference {
+            index: frame.index,
+            pyramid,
+            world_from_cam_gt: frame.world_from_cam,
+        });
+        self.tracks.clear();
+        self.points.clear();
+        self.replenish(img);
+        if let Some(w) = self.window.as_mut() {
+            w.start(self.tracks.iter().map(|t| (t.id, normalized(k, t.at_ref))));
+        }
+    }
+
     fn replenish(&mut self, img: &Image<u8, 1>) {
         if self.tracks.len() >= self.cfg.max_features {
             return;
@@ -328,7 +361,13 @@ fn information(inliers: usize, scale: ScaleSource) -> Mat6 {
         ScaleSource::GroundTruth => n * 1.0e2,
         ScaleSource::Triangulation => n * 2.0,
         ScaleSource::ConstantSpeed => 1.0,
-        ScaleSource::None => 1e-3,
+        ScaleSource::None | ScaleSource::Predicted => 1e-3,
+    };
+    // A predicted motion measured no rotation either.
+    let rot = if scale == ScaleSource::Predicted {
+        1.0
+    } else {
+        rot
     };
     Mat6::from_diagonal(&crate::geometry::Vec6::new(
         trans, trans, trans, rot, rot, rot,
@@ -368,16 +407,8 @@ impl Odometry for GeometricOdometry {
             })?;
         lap(&mut self.stage_ms[Stage::Pyramid as usize], &mut t);
         let Some(reference) = self.reference.as_mut() else {
-            self.reference = Some(Reference {
-                index: frame.index,
-                pyramid,
-                world_from_cam_gt: frame.world_from_cam,
-            });
-            self.replenish(&u8img);
+            self.restart(frame, pyramid, &u8img, &k);
             lap(&mut self.stage_ms[Stage::Detect as usize], &mut t);
-            if let Some(w) = self.window.as_mut() {
-                w.start(self.tracks.iter().map(|t| (t.id, normalized(&k, t.at_ref))));
-            }
             return Ok(None);
         };
         let ref_index = reference.index;
@@ -406,7 +437,27 @@ impl Odometry for GeometricOdometry {
                 .map(|(t, p)| Track { last: p, ..t })
                 .collect();
         };
-        if parallax < self.cfg.min_parallax_px || followed.len() < self.cfg.min_inliers {
+        if followed.len() < self.cfg.min_inliers {
+            // Lost: too few tracks survived (a motion too large for the pyramid, a blank or
+            // changed view). Holding the reference would lose more of them on every frame, so
+            // the frame gets the last step's motion and becomes a fresh reference.
+            let correspondences = correspondences(&followed, None);
+            let ref_from_cur = self.last_motion;
+            self.restart(frame, pyramid, &u8img, &k);
+            lap(&mut self.stage_ms[Stage::Detect as usize], &mut t);
+            return Ok(Some(OdometryEstimate {
+                reference: ref_index,
+                ref_from_cur,
+                information: information(0, ScaleSource::Predicted),
+                scale: ScaleSource::Predicted,
+                parallax_px: parallax,
+                inliers: 0,
+                new_reference: true,
+                flow: None,
+                correspondences,
+            }));
+        }
+        if parallax < self.cfg.min_parallax_px {
             let correspondences = correspondences(&followed, None);
             hold(self, followed);
             return Ok(Some(OdometryEstimate {
@@ -482,7 +533,7 @@ impl Odometry for GeometricOdometry {
                 median(ratios).unwrap_or(self.last_step),
                 ScaleSource::Triangulation,
             )
-        } else if self.points.is_empty() {
+        } else if !self.unit_defined {
             // The very first measured step defines the unit.
             (1.0, ScaleSource::Triangulation)
         } else {
@@ -517,6 +568,8 @@ impl Odometry for GeometricOdometry {
             }
         }
         self.last_step = cur_from_ref.translation.norm();
+        self.unit_defined = true;
+        self.last_motion = cur_from_ref.inverse();
         let step = self.last_step;
 
         // New 3-D points in the current frame, at the chain's scale.

@@ -70,8 +70,13 @@ pub enum ScaleSource {
     /// Assumed: the previous step's length carried over (constant speed), because the scale could
     /// not be measured.
     ConstantSpeed,
-    /// No translation measured (the camera did not move enough, or tracking failed).
+    /// No translation measured (the camera did not move enough, or the motion estimate failed):
+    /// the pose is held at the reference's.
     None,
+    /// Nothing measured: the tracking was lost, the motion is the last measured step's
+    /// (constant velocity) and the backend restarted from this frame. Counted as a lost frame
+    /// ([`crate::pipeline::SlamResult::odometry_lost`]).
+    Predicted,
 }
 
 /// A feature seen in the reference frame and found again in the current frame.

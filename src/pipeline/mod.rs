@@ -164,9 +164,11 @@ struct FrameRecord {
     kf_from_cam: Se3,
     odom_world_from_cam: Se3,
     ground_truth: Option<Se3>,
-    /// The odometry measured no translation at this frame (it held the pose: tracking lost, or
-    /// no motion).
+    /// The odometry measured no translation at this frame and held the pose (no motion, or
+    /// the motion estimate failed).
     held: bool,
+    /// The odometry lost the tracking at this frame and predicted its motion.
+    lost: bool,
 }
 
 #[derive(Clone, Copy, Debug)]
@@ -201,31 +203,39 @@ pub struct SlamResult {
     /// Edges rejected by the last optimisation.
     pub rejected_edges: Vec<usize>,
     /// Frames after the first at which the odometry measured no translation
-    /// ([`crate::odometry::ScaleSource::None`]: it held the pose because tracking failed or the
-    /// camera did not move).
+    /// ([`crate::odometry::ScaleSource::None`]: it held the pose because the camera did not move
+    /// or the motion estimate failed).
     pub odometry_held: usize,
+    /// Frames at which the odometry lost the tracking and predicted the motion from the last
+    /// one, restarting from the frame ([`crate::odometry::ScaleSource::Predicted`]).
+    pub odometry_lost: usize,
     /// The odometry backend's time per stage over the run, milliseconds
     /// ([`Odometry::stage_ms`]).
     pub odometry_stage_ms: Vec<(&'static str, f64)>,
 }
 
 impl SlamResult {
-    /// A sentence in the user's terms when the odometry held the pose on most frames ("odometry
-    /// lost on 99 of 100 frames ..."), the usual reason a run's trajectory is unusable; `None`
-    /// when it measured motion on at least half of the frames.
+    /// A sentence in the user's terms when the odometry measured no motion on most frames
+    /// ("odometry lost on 99 of 100 frames ..."), the usual reason a run's trajectory is
+    /// unusable; `None` when it measured motion on at least half of the frames.
     pub fn odometry_warning(&self) -> Option<String> {
         let n = self.trajectory.len();
         let measured = n.saturating_sub(1);
-        (measured > 0 && 2 * self.odometry_held > measured).then(|| {
+        let unmeasured = self.odometry_held + self.odometry_lost;
+        (measured > 0 && 2 * unmeasured > measured).then(|| {
+            let what = match (self.odometry_held, self.odometry_lost) {
+                (h, 0) => format!("no motion measured, pose held on {h}"),
+                (0, l) => format!("tracking lost, motion predicted on {l}"),
+                (h, l) => format!("pose held on {h}, tracking lost and motion predicted on {l}"),
+            };
             format!(
-                "odometry lost (no motion measured, pose held) on {} of {} frames: the \
-                 trajectory {}",
-                self.odometry_held,
-                measured,
-                if self.odometry_held == measured {
+                "odometry lost ({what}) on {unmeasured} of {measured} frames: the trajectory {}",
+                if unmeasured == measured {
                     "stays at the first pose"
-                } else {
+                } else if self.odometry_lost == 0 {
                     "is mostly held in place"
+                } else {
+                    "is mostly dead reckoning"
                 }
             )
         })
@@ -618,6 +628,9 @@ impl Slam {
             held: est
                 .as_ref()
                 .is_some_and(|e| e.scale == crate::odometry::ScaleSource::None),
+            lost: est
+                .as_ref()
+                .is_some_and(|e| e.scale == crate::odometry::ScaleSource::Predicted),
         });
         timings.total_ms = ms_since(t0);
         let out = FrameOutput {
@@ -728,6 +741,7 @@ impl Slam {
             rejected_candidates: std::mem::take(&mut self.rejected_candidates),
             rejected_edges: std::mem::take(&mut self.rejected),
             odometry_held: self.frames.iter().filter(|f| f.held).count(),
+            odometry_lost: self.frames.iter().filter(|f| f.lost).count(),
             odometry_stage_ms: self.odometry.stage_ms(),
         };
         for o in &mut self.observers {

@@ -40,6 +40,8 @@ pub struct RunContents {
     pub rejections: bool,
     /// Camera images are logged (the camera view).
     pub images: bool,
+    /// The odometry lost the tracking on at least one frame (the event log says where).
+    pub odometry_lost: bool,
 }
 
 /// Extents of the finished run, to frame the map and the 3-D view; `None` while streaming.
@@ -349,9 +351,9 @@ pub fn review_layout(contents: &RunContents, bounds: Option<&SceneBounds>) -> La
     };
     let grid = Layout::Grid(plots.into_iter().map(view).collect(), columns);
     let mut bottom = vec![(grid, 0.66)];
-    if c.loops || c.rejections {
+    if c.loops || c.rejections || c.odometry_lost {
         let events = ViewSpec::new(
-            "events: loops, rejections, graph optimisations",
+            "events: loops, rejections, graph optimisations, lost tracking",
             ViewClass::TextLog,
             paths::EVENTS,
             vec![paths::EVENTS],
@@ -557,6 +559,7 @@ mod tests {
             loops: true,
             rejections: true,
             images: true,
+            odometry_lost: true,
         }
     }
 
@@ -571,7 +574,7 @@ mod tests {
     #[test]
     fn views_follow_the_runs_contents() {
         let full = names(&all());
-        assert_eq!(full.len(), 13, "{full:?}");
+        assert_eq!(full.len(), 14, "{full:?}");
         assert!(full.contains(&"dense flow") && full.contains(&"keyframe similarity"));
         let bare = names(&RunContents::default());
         assert_eq!(
@@ -590,7 +593,31 @@ mod tests {
             ..all()
         });
         assert!(!geometric.contains(&"dense flow"));
-        assert_eq!(geometric.len(), 12);
+        assert_eq!(geometric.len(), 13);
+        // The loop precision / recall plot needs ground truth and a loop closer.
+        let loop_plot = "loops vs ground truth";
+        assert!(full.contains(&loop_plot));
+        for c in [
+            RunContents {
+                ground_truth: false,
+                ..all()
+            },
+            RunContents {
+                loop_closer: false,
+                ..all()
+            },
+        ] {
+            assert!(!names(&c).contains(&loop_plot), "{c:?}");
+        }
+        // A lost frame alone brings the event log.
+        let lost = names(&RunContents {
+            odometry_lost: true,
+            ..RunContents::default()
+        });
+        assert!(
+            lost.contains(&"events: loops, rejections, graph optimisations, lost tracking"),
+            "{lost:?}"
+        );
     }
 
     #[test]

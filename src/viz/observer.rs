@@ -885,6 +885,15 @@ impl Observer for RerunObserver {
             }
             self.scalar(paths::INLIERS, est.inliers as f64);
             self.scalar(paths::PARALLAX, est.parallax_px);
+            if est.scale == crate::odometry::ScaleSource::Predicted {
+                self.contents.odometry_lost = true;
+                self.event(format!(
+                    "odometry lost at frame {}: {} tracks left, motion predicted from the last \
+                     step, restarted from this frame",
+                    out.index,
+                    est.correspondences.len()
+                ));
+            }
             if self.streaming {
                 self.send_blueprint(None);
             }

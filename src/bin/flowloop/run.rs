@@ -426,6 +426,7 @@ pub fn run(a: Args) -> Result<()> {
                 }))
                 .collect::<Vec<_>>(),
             "odometry_held_frames": result.odometry_held,
+            "odometry_lost_frames": result.odometry_lost,
             "seconds": seconds,
             "frames_per_second": n as f64 / seconds.max(1e-9),
         });
@@ -457,6 +458,9 @@ pub fn run(a: Args) -> Result<()> {
             }
             j["loop_evaluation"] = serde_json::to_value(&ev.loops)?;
         }
+        if let Some(gt) = &result.ground_truth {
+            j["ground_truth_length_m"] = gt.path_length().into();
+        }
         println!("{}", serde_json::to_string_pretty(&j)?);
     } else {
         println!(
@@ -472,6 +476,13 @@ pub fn run(a: Args) -> Result<()> {
                 .map(|(k, v)| format!("{k} {:.1}", v / n.max(1) as f64))
                 .collect();
             println!("odometry, ms per frame: {}", stages.join(", "));
+        }
+        if result.odometry_lost + result.odometry_held > 0 {
+            println!(
+                "odometry: tracking lost on {} frames (motion predicted, restarted there), pose \
+                 held on {} (no motion measured)",
+                result.odometry_lost, result.odometry_held
+            );
         }
         match &evals {
             Some(ev) if ev.sim3_failure.is_none() => println!(
