@@ -220,7 +220,6 @@ impl GeometricOdometry {
         Ok((u8img, f32img))
     }
 
-    /// Detects corners in grid cells that hold no track, up to the feature budget.
     /// Makes `frame` the reference with fresh corners and no 3-D points (the first frame, and
     /// a frame on which the tracking was lost); the window restarts from it.
     fn restart(
@@ -243,6 +242,7 @@ impl GeometricOdometry {
         }
     }
 
+    /// Detects corners in grid cells that hold no track, up to the feature budget.
     fn replenish(&mut self, img: &Image<u8, 1>) {
         if self.tracks.len() >= self.cfg.max_features {
             return;

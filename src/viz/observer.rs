@@ -809,9 +809,7 @@ impl RerunObserver {
             self.fail("blueprint", e.to_string());
         }
     }
-}
 
-impl RerunObserver {
     /// Adds the keyframe `out` to the loop evaluation and logs the precision and recall so far
     /// (once they are defined). A keyframe without ground truth is left out.
     fn evaluate_loops(&mut self, out: &FrameOutput) {
