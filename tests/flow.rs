@@ -470,7 +470,7 @@ fn learned_odometry_on_three_kitti_frames_is_finite_and_within_measured_bounds()
             // perpendicular to the true one: see weights/tiny.provenance.md.
             let (max_rot, max_dir) = match source {
                 PoseSource::Head => (1.0, 25.0),
-                PoseSource::FlowEssential => (4.0, 100.0),
+                PoseSource::FlowEssential | PoseSource::GuidedTracks => (4.0, 100.0),
             };
             assert!(
                 rot_err < max_rot,
@@ -482,6 +482,54 @@ fn learned_odometry_on_three_kitti_frames_is_finite_and_within_measured_bounds()
             );
         }
     }
+}
+
+/// The flow-guided geometric backend ([`PoseSource::GuidedTracks`]) through the factory the
+/// pipeline uses: the network's flow seeds the LK tracks, and on KITTI the LK tracks carry
+/// every step (the flow tracks are the second tier), so its rotations and step lengths are
+/// the classical backend's quality: within 0.3 deg of the ground truth on frames 0-9, as in
+/// `tests/odometry.rs`, with triangulated scale after the first step.
+#[test]
+fn flow_guided_odometry_tracks_kitti_with_the_classical_accuracy() {
+    use flowloop::odometry::{GeometricConfig, ScaleSource, learned_odometry};
+    let seq = KittiSequence::open(&common::shared_data("kitti/00-first100"), 0).unwrap();
+    let gt = seq.ground_truth().unwrap().to_vec();
+    let mut odo = learned_odometry(
+        LearnedConfig {
+            input_size: Some([320, 96]),
+            pose_source: PoseSource::GuidedTracks,
+            ..LearnedConfig::default()
+        },
+        GeometricConfig::default(),
+    )
+    .unwrap();
+    assert_eq!(odo.name(), "flow-guided geometric");
+    let mut measured = 0;
+    for f in seq.take(10) {
+        let f = f.unwrap();
+        let i = f.index;
+        let Some(e) = odo.track(&f).unwrap() else {
+            assert_eq!(i, 0, "only the first frame has no estimate");
+            continue;
+        };
+        if e.scale == ScaleSource::None {
+            continue;
+        }
+        measured += 1;
+        let g = gt[e.reference].inverse() * gt[i];
+        let rot_err = (e.ref_from_cur.rotation.inverse() * g.rotation)
+            .angle()
+            .to_degrees();
+        assert!(rot_err < 0.3, "frame {i}: rotation error {rot_err} deg");
+        assert!(e.inliers >= 100, "frame {i}: {} inliers", e.inliers);
+        if measured > 1 {
+            assert_eq!(e.scale, ScaleSource::Triangulation, "frame {i}");
+        }
+    }
+    assert!(measured >= 4, "{measured} measured steps");
+    let stages = odo.stage_ms();
+    let prior_ms = stages.iter().find(|s| s.0 == "flow_prior").map(|s| s.1);
+    assert!(prior_ms.is_some_and(|ms| ms > 0.0), "{stages:?}");
 }
 
 /// The shipped weights as constants (inference: the fused kernels run).

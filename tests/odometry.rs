@@ -1,4 +1,5 @@
-//! Geometric odometry against KITTI 00 ground truth (frames 0-99 of ../shared/data).
+//! Geometric odometry against KITTI ground truth (../shared/data), and with a flow prior on
+//! the synthetic `fast` route.
 
 #![allow(clippy::unwrap_used, clippy::expect_used)]
 
@@ -252,4 +253,101 @@ fn kitti_07_drift_stays_below_the_measured_bounds() {
     assert!(t_rel < 17.5, "median t_rel {t_rel} %");
     assert!(r_rel < 2.0, "median r_rel {r_rel} deg/100 m");
     assert!(ate < 13.0, "median ATE {ate} m");
+}
+
+/// The ground-truth flow from the previous frame, rendered from the synthetic world: the
+/// oracle [`FlowPrior`](flowloop::odometry::FlowPrior) (the learned network's flow is one that
+/// estimates it).
+struct TrueFlowPrior {
+    world: std::sync::Arc<flowloop::synth::World>,
+    previous: Option<(Se3, flowloop::synth::DepthMap)>,
+}
+
+impl flowloop::odometry::FlowPrior for TrueFlowPrior {
+    fn flow_from_previous(
+        &mut self,
+        frame: &flowloop::input::Frame,
+    ) -> Result<Option<flowloop::formats::FlowField>, flowloop::odometry::OdometryError> {
+        let pose = frame
+            .world_from_cam
+            .expect("synthetic frames carry their pose");
+        let k = frame.intrinsics;
+        let flow = self.previous.as_ref().map(|(prev, depth)| {
+            flowloop::synth::flow_between(&self.world, &k, prev, depth, &pose).flow
+        });
+        self.previous = Some((pose, flowloop::synth::render_depth(&self.world, &pose, &k)));
+        Ok(flow)
+    }
+}
+
+/// Sim(3) ATE (m) and frames tracked by the prior alone of the geometric backend on the
+/// synthetic `fast` route (paper A's large-displacement case) at 320x240, with the
+/// ground-truth step lengths, with and without the oracle flow prior.
+fn fast_route_ate(prior: bool) -> (f64, usize) {
+    use flowloop::eval::{Alignment, EvalConfig, MetricResult, evaluate_trajectories};
+    use flowloop::geometry::Trajectory;
+    use flowloop::synth::{SynthConfig, SynthSequence, TrajectoryKind};
+    let seq = SynthSequence::new(&SynthConfig {
+        trajectory: TrajectoryKind::Fast,
+        frames: 150,
+        width: 320,
+        height: 240,
+        ..SynthConfig::default()
+    })
+    .unwrap();
+    let cfg = GeometricConfig {
+        ground_truth_scale: true,
+        ..GeometricConfig::default()
+    };
+    let mut odo = GeometricOdometry::new(cfg);
+    if prior {
+        odo = odo.with_flow_prior(Box::new(TrueFlowPrior {
+            world: seq.world().clone(),
+            previous: None,
+        }));
+    }
+    let (mut est, mut gt): (Vec<Se3>, Vec<Se3>) = (Vec::new(), Vec::new());
+    for frame in seq {
+        let frame = frame.unwrap();
+        gt.push(frame.world_from_cam.unwrap());
+        let w = match odo.track(&frame).unwrap() {
+            None => gt[0],
+            Some(e) => est[e.reference] * e.ref_from_cur,
+        };
+        est.push(w);
+    }
+    let cfg = EvalConfig {
+        alignment: Alignment::Sim3,
+        ..EvalConfig::default()
+    };
+    let (r, e) = (Trajectory::from_poses(gt), Trajectory::from_poses(est));
+    let MetricResult::Errors(a) = evaluate_trajectories(&r, &e, &cfg).unwrap().result else {
+        panic!("not an error series")
+    };
+    (a.stats.rmse, odo.flow_track_frames())
+}
+
+/// Measured (release build): 40.30 m without the prior (LK loses the tracks on 42 frames),
+/// 2.58 m with it, 45 frames measured with the flow tracks (with the LK seeds moved by the
+/// true flow but no flow tracks, 18.7 m: the city at 320x240 gives 30-90 corners, too few for
+/// the 5-point fit on the frames where LK fails). Bounds: 3x the measured error with the
+/// prior, and at least 35 of the 150 frames fitted with the flow tracks (both fail when
+/// the second tier is off).
+#[test]
+fn a_true_flow_prior_carries_the_tracks_through_large_displacements() {
+    let (without, _) = fast_route_ate(false);
+    let (with, flow_frames) = fast_route_ate(true);
+    eprintln!(
+        "fast route, 150 frames at 320x240: ATE {without:.2} m without the prior, {with:.2} m \
+         with it ({flow_frames} frames measured with the flow tracks)"
+    );
+    assert!(
+        without > 20.0,
+        "the route no longer defeats LK alone: {without} m"
+    );
+    assert!(
+        with < 8.0,
+        "{with} m with the true flow (without: {without} m)"
+    );
+    assert!(flow_frames >= 35, "{flow_frames} frames on the flow tracks");
 }

@@ -43,6 +43,37 @@ impl FlowField {
         self.data[i + 1] = uv.1;
     }
 
+    /// The flow at the sub-pixel position `(x, y)` (pixel centres at integers), bilinearly
+    /// interpolated over the four neighbours; `None` outside the field, or where a neighbour is
+    /// not finite or is unknown (`.flo`'s marker).
+    pub fn sample(&self, x: f32, y: f32) -> Option<(f32, f32)> {
+        if !(x >= 0.0 && y >= 0.0) || self.width == 0 || self.height == 0 {
+            return None;
+        }
+        let (x0, y0) = (x.floor() as usize, y.floor() as usize);
+        if x0 >= self.width || y0 >= self.height {
+            return None;
+        }
+        let (x1, y1) = ((x0 + 1).min(self.width - 1), (y0 + 1).min(self.height - 1));
+        let (ax, ay) = (x - x0 as f32, y - y0 as f32);
+        let mut acc = (0.0f32, 0.0f32);
+        for (xi, yi, w) in [
+            (x0, y0, (1.0 - ax) * (1.0 - ay)),
+            (x1, y0, ax * (1.0 - ay)),
+            (x0, y1, (1.0 - ax) * ay),
+            (x1, y1, ax * ay),
+        ] {
+            let (u, v) = self.get(xi, yi);
+            let known = |c: f32| c.is_finite() && c.abs() <= UNKNOWN_FLOW_THRESHOLD;
+            if !(known(u) && known(v)) {
+                return None;
+            }
+            acc.0 += w * u;
+            acc.1 += w * v;
+        }
+        Some(acc)
+    }
+
     /// Average end-point error against `gt` over pixels whose ground truth is known (and where
     /// `mask`, if given, is true). `None` if the sizes differ or no pixel counts.
     pub fn epe(&self, gt: &FlowField, mask: Option<&[bool]>) -> Option<f64> {
@@ -128,4 +159,53 @@ pub fn write_flo(path: &Path, flow: &FlowField) -> Result<(), FormatError> {
     }
     let mut f = super::text::create_file(path)?;
     f.write_all(&buf).map_err(|e| FormatError::io(path, e))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A field whose flow is an affine function of the pixel: bilinear sampling must reproduce
+    /// it exactly between pixel centres.
+    fn affine(w: usize, h: usize) -> FlowField {
+        let mut f = FlowField::zeros(w, h);
+        for y in 0..h {
+            for x in 0..w {
+                f.set(
+                    x,
+                    y,
+                    (0.5 * x as f32 - 2.0, 0.25 * y as f32 + 0.1 * x as f32),
+                );
+            }
+        }
+        f
+    }
+
+    #[test]
+    fn sample_interpolates_an_affine_field_exactly() {
+        let f = affine(7, 5);
+        for &(x, y) in &[(0.0f32, 0.0f32), (2.5, 1.25), (5.9, 3.999), (3.0, 2.0)] {
+            let (u, v) = f.sample(x, y).unwrap();
+            assert!((u - (0.5 * x - 2.0)).abs() < 1e-5, "u at ({x}, {y}): {u}");
+            assert!(
+                (v - (0.25 * y + 0.1 * x)).abs() < 1e-5,
+                "v at ({x}, {y}): {v}"
+            );
+        }
+        // The last row and column clamp their missing neighbour (weight 0 at the centre).
+        assert_eq!(f.sample(6.0, 4.0), Some(f.get(6, 4)));
+    }
+
+    #[test]
+    fn sample_refuses_outside_points_and_unknown_neighbours() {
+        let mut f = affine(4, 3);
+        assert_eq!(f.sample(-0.1, 1.0), None);
+        assert_eq!(f.sample(1.0, 3.0), None);
+        assert_eq!(f.sample(f32::NAN, 1.0), None);
+        f.set(2, 1, (2e9, 0.0));
+        assert_eq!(f.sample(1.5, 0.5), None);
+        assert!(f.sample(0.5, 0.5).is_some());
+        f.set(0, 0, (f32::NAN, 0.0));
+        assert_eq!(f.sample(0.2, 0.2), None);
+    }
 }

@@ -6,12 +6,20 @@
 //! The backend keeps a *reference frame* and a set of tracks (corners with ids) found in it.
 //! For every new frame:
 //! 1. the tracks are followed from the reference into the frame with kornia's pyramidal LK,
-//!    seeded with their last position, and kept only if tracking back lands within
+//!    seeded with their last position (moved by the previous -> current flow of a
+//!    [`FlowPrior`] when the backend has one, e.g. the learned network's: displacements
+//!    beyond the pyramid's reach then start next to their answer), and kept only if
+//!    tracking back lands within
 //!    [`GeometricConfig::max_forward_backward_px`] of the start. Each frame's pyramid is built
 //!    once and every level padded by its replicated border, so every 21x21 window around a
 //!    point of the image takes kornia's interior fast path, and a track that leaves the image
 //!    is dropped (module `odometry::lk`);
-//! 2. if fewer than [`GeometricConfig::min_inliers`] tracks survive, the tracking is lost
+//! 2. with a [`FlowPrior`], the backend also keeps *flow tracks*: a grid of points (one per
+//!    half detection cell) seeded at each new reference and moved by the prior's flow alone,
+//!    so they reach textureless surfaces and motions where LK gives up. They are the second
+//!    tier: used (beside the LK tracks) only for a frame on which fewer than
+//!    [`GeometricConfig::min_inliers`] LK tracks survive or their 5-point fit fails. If
+//!    fewer than [`GeometricConfig::min_inliers`] tracks survive, the tracking is lost
 //!    (a motion too large for the pyramid, a blank or new view): the frame gets the last
 //!    step's motion ([`ScaleSource::Predicted`], constant velocity) and becomes a fresh
 //!    reference with new corners, and the scale chain goes on from the last step's length;
@@ -37,6 +45,7 @@ use super::lk::{LkPyramid, track as lk_track};
 use super::two_view::{TwoViewParams, relative_pose_5pt};
 use super::window::{Window, normalized};
 use super::{Correspondence, Odometry, OdometryError, OdometryEstimate, ScaleSource};
+use crate::formats::FlowField;
 use crate::geometry::{Mat6, PinholeIntrinsics, Se3, Vec3};
 use crate::input::Frame;
 use kornia_image::{Image, ImageSize};
@@ -103,6 +112,21 @@ impl Default for GeometricConfig {
     }
 }
 
+/// A dense motion prior for [`GeometricOdometry`]: the flow from the previous frame into the
+/// current one, which moves every track's LK seed (step 1 of the module docs) and stands in
+/// for LK where LK loses the tracks (step 2).
+///
+/// The learned network's flow is one ([`crate::odometry::NetworkFlowPrior`], feature
+/// `learned`); any dense flow (a ground-truth field in a test, another estimator) can be.
+pub trait FlowPrior: Send {
+    /// Called once per frame, in order, before the frame is tracked. Returns the flow
+    /// `previous -> frame` in `frame`'s pixels (`None` for the first frame).
+    ///
+    /// # Errors
+    /// [`OdometryError`] naming the frame when the flow cannot be computed.
+    fn flow_from_previous(&mut self, frame: &Frame) -> Result<Option<FlowField>, OdometryError>;
+}
+
 #[derive(Clone, Copy, Debug)]
 struct Track {
     id: u64,
@@ -135,6 +159,12 @@ pub struct GeometricOdometry {
     last_motion: Se3,
     next_id: u64,
     window: Option<Window>,
+    /// The dense motion prior of the LK seeds, if any.
+    prior: Option<Box<dyn FlowPrior>>,
+    /// The prior's grid of flow tracks since the reference (second tier, module docs step 2).
+    flow_tracks: Vec<Track>,
+    /// Frames whose motion was measured with the flow tracks (the LK tracks alone failed).
+    flow_track_frames: usize,
     /// Milliseconds per stage so far, in the order of [`STAGES`].
     stage_ms: [f64; STAGES.len()],
 }
@@ -146,6 +176,8 @@ enum Stage {
     Convert,
     /// The padded pyramid and its gradients.
     Pyramid,
+    /// The [`FlowPrior`]'s flow (0 without one).
+    FlowPrior,
     /// LK from the reference into the frame.
     LkForward,
     /// LK back, for the forward-backward check.
@@ -159,9 +191,10 @@ enum Stage {
 }
 
 /// The names of the [`Stage`]s, in their order.
-const STAGES: [&str; 7] = [
+const STAGES: [&str; 8] = [
     "convert",
     "pyramid",
+    "flow_prior",
     "lk_forward",
     "lk_backward",
     "five_point",
@@ -190,9 +223,24 @@ impl GeometricOdometry {
             next_id: 0,
             window: (cfg.window_keyframes > 0)
                 .then(|| Window::new(cfg.window_keyframes, cfg.window_huber_px)),
+            prior: None,
+            flow_tracks: Vec::new(),
+            flow_track_frames: 0,
             cfg,
             stage_ms: [0.0; STAGES.len()],
         }
+    }
+
+    /// Seeds the LK tracks with `prior`'s flow (module docs, steps 1-2).
+    pub fn with_flow_prior(mut self, prior: Box<dyn FlowPrior>) -> Self {
+        self.prior = Some(prior);
+        self
+    }
+
+    /// Frames so far whose motion was measured with the [`FlowPrior`]'s flow tracks because
+    /// the LK tracks alone failed (module docs, step 2).
+    pub fn flow_track_frames(&self) -> usize {
+        self.flow_track_frames
     }
 
     /// Number of live tracks.
@@ -237,8 +285,30 @@ impl GeometricOdometry {
         self.tracks.clear();
         self.points.clear();
         self.replenish(img);
+        self.seed_flow_tracks(k);
         if let Some(w) = self.window.as_mut() {
             w.start(self.tracks.iter().map(|t| (t.id, normalized(k, t.at_ref))));
+        }
+    }
+
+    /// A fresh grid of flow tracks in the reference (with a [`FlowPrior`] only): one point per
+    /// half detection cell, at the cell centres.
+    fn seed_flow_tracks(&mut self, k: &PinholeIntrinsics) {
+        self.flow_tracks.clear();
+        if self.prior.is_none() {
+            return;
+        }
+        let step = (self.cfg.cell_size / 2).max(4);
+        for y in (step / 2..k.height as usize).step_by(step) {
+            for x in (step / 2..k.width as usize).step_by(step) {
+                let xy = [x as f32, y as f32];
+                self.flow_tracks.push(Track {
+                    id: self.next_id,
+                    at_ref: xy,
+                    last: xy,
+                });
+                self.next_id += 1;
+            }
         }
     }
 
@@ -376,11 +446,21 @@ fn information(inliers: usize, scale: ScaleSource) -> Mat6 {
 
 impl Odometry for GeometricOdometry {
     fn name(&self) -> &'static str {
-        "geometric"
+        if self.prior.is_some() {
+            "flow-guided geometric"
+        } else {
+            "geometric"
+        }
     }
 
     fn stage_ms(&self) -> Vec<(&'static str, f64)> {
-        STAGES.iter().copied().zip(self.stage_ms).collect()
+        // The flow prior's stage only where there is one.
+        STAGES
+            .iter()
+            .copied()
+            .zip(self.stage_ms)
+            .filter(|(name, _)| self.prior.is_some() || *name != STAGES[Stage::FlowPrior as usize])
+            .collect()
     }
 
     fn track(&mut self, frame: &Frame) -> Result<Option<OdometryEstimate>, OdometryError> {
@@ -406,6 +486,36 @@ impl Odometry for GeometricOdometry {
                 message: e.to_string(),
             })?;
         lap(&mut self.stage_ms[Stage::Pyramid as usize], &mut t);
+        let prior = match self.prior.as_mut() {
+            Some(p) => p.flow_from_previous(frame)?,
+            None => None,
+        };
+        lap(&mut self.stage_ms[Stage::FlowPrior as usize], &mut t);
+        if let Some(flow) = &prior {
+            if (flow.width, flow.height) != (k.width as usize, k.height as usize) {
+                return Err(OdometryError::BadFrame {
+                    index: frame.index,
+                    message: format!(
+                        "the flow prior is {}x{}, the frame {}x{}",
+                        flow.width, flow.height, k.width, k.height
+                    ),
+                });
+            }
+            for t in &mut self.tracks {
+                if let Some((u, v)) = flow.sample(t.last[0], t.last[1]) {
+                    t.last = [t.last[0] + u, t.last[1] + v];
+                }
+            }
+            // A flow track lives on the prior alone: it ends where the flow is unknown.
+            self.flow_tracks
+                .retain_mut(|t| match flow.sample(t.last[0], t.last[1]) {
+                    Some((u, v)) => {
+                        t.last = [t.last[0] + u, t.last[1] + v];
+                        true
+                    }
+                    None => false,
+                });
+        }
         let Some(reference) = self.reference.as_mut() else {
             self.restart(frame, pyramid, &u8img, &k);
             lap(&mut self.stage_ms[Stage::Detect as usize], &mut t);
@@ -413,7 +523,7 @@ impl Odometry for GeometricOdometry {
         };
         let ref_index = reference.index;
         let ref_gt = reference.world_from_cam_gt;
-        let followed = follow(
+        let mut followed = follow(
             &self.tracks,
             &self.cfg,
             &mut reference.pyramid,
@@ -422,6 +532,22 @@ impl Odometry for GeometricOdometry {
             &mut self.stage_ms[Stage::LkForward as usize..=Stage::LkBackward as usize],
         )?;
         t = std::time::Instant::now();
+        // The LK tracks are `followed[..lk_count]`; the flow tracks, once added, follow them.
+        let lk_count = followed.len();
+        let (w, h) = (k.width as f32, k.height as f32);
+        let add_flow_tracks = |followed: &mut Vec<(Track, [f32; 2])>, flow_tracks: &[Track]| {
+            followed.extend(
+                flow_tracks
+                    .iter()
+                    .filter(|t| {
+                        t.last[0] >= 0.0 && t.last[1] >= 0.0 && t.last[0] < w && t.last[1] < h
+                    })
+                    .map(|t| (*t, t.last)),
+            );
+        };
+        if followed.len() < self.cfg.min_inliers && prior.is_some() {
+            add_flow_tracks(&mut followed, &self.flow_tracks);
+        }
         let parallax = median(
             followed
                 .iter()
@@ -431,9 +557,11 @@ impl Odometry for GeometricOdometry {
         .unwrap_or(0.0);
 
         let hold = |this: &mut Self, followed: Vec<(Track, [f32; 2])>| {
-            // Keep the reference; remember where the tracks are now as LK seeds.
+            // Keep the reference; remember where the LK tracks are now as LK seeds (the flow
+            // tracks went on with the prior).
             this.tracks = followed
                 .into_iter()
+                .take(lk_count)
                 .map(|(t, p)| Track { last: p, ..t })
                 .collect();
         };
@@ -473,14 +601,6 @@ impl Odometry for GeometricOdometry {
             }));
         }
 
-        let x1: Vec<[f64; 2]> = followed
-            .iter()
-            .map(|(t, _)| [f64::from(t.at_ref[0]), f64::from(t.at_ref[1])])
-            .collect();
-        let x2: Vec<[f64; 2]> = followed
-            .iter()
-            .map(|(_, p)| [f64::from(p[0]), f64::from(p[1])])
-            .collect();
         let seed = self.cfg.seed ^ frame.index as u64;
         let params = TwoViewParams {
             threshold_px: self.cfg.ransac_threshold_px,
@@ -488,7 +608,24 @@ impl Odometry for GeometricOdometry {
             min_inliers: self.cfg.min_inliers,
             seed,
         };
-        let two_view = match relative_pose_5pt(&x1, &x2, &k, &k, &params) {
+        let five_point = |followed: &[(Track, [f32; 2])]| {
+            let x1: Vec<[f64; 2]> = followed
+                .iter()
+                .map(|(t, _)| [f64::from(t.at_ref[0]), f64::from(t.at_ref[1])])
+                .collect();
+            let x2: Vec<[f64; 2]> = followed
+                .iter()
+                .map(|(_, p)| [f64::from(p[0]), f64::from(p[1])])
+                .collect();
+            relative_pose_5pt(&x1, &x2, &k, &k, &params)
+        };
+        let mut fit = five_point(&followed);
+        if fit.is_err() && followed.len() == lk_count && prior.is_some() {
+            // The LK tracks alone give no motion: the second tier, with the flow tracks.
+            add_flow_tracks(&mut followed, &self.flow_tracks);
+            fit = five_point(&followed);
+        }
+        let two_view = match fit {
             Ok(tv) => tv,
             Err(_) => {
                 let correspondences = correspondences(&followed, None);
@@ -507,6 +644,9 @@ impl Odometry for GeometricOdometry {
             }
         };
         lap(&mut self.stage_ms[Stage::FivePoint as usize], &mut t);
+        if followed.len() > lk_count {
+            self.flow_track_frames += 1;
+        }
         let cur_from_ref_unit = two_view.cam2_from_cam1;
         let correspondences = correspondences(&followed, Some(&two_view.inliers));
 
@@ -581,8 +721,8 @@ impl Odometry for GeometricOdometry {
             .collect();
 
         lap(&mut self.stage_ms[Stage::Scale as usize], &mut t);
-        // The frame becomes the reference; keep inlier tracks only.
-        self.tracks = followed
+        // The frame becomes the reference; keep inlier LK tracks only.
+        self.tracks = followed[..lk_count]
             .iter()
             .zip(&two_view.inliers)
             .filter(|(_, inl)| **inl)
@@ -599,6 +739,7 @@ impl Odometry for GeometricOdometry {
             world_from_cam_gt: frame.world_from_cam,
         });
         self.replenish(&u8img);
+        self.seed_flow_tracks(&k);
         lap(&mut self.stage_ms[Stage::Detect as usize], &mut t);
 
         Ok(Some(OdometryEstimate {

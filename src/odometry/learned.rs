@@ -1,6 +1,10 @@
 //! Learned odometry: the dual-task network (flow backbone + triple head, module
 //! [`crate::heads`]) run on consecutive frames.
 //!
+//! [`PoseSource::GuidedTracks`] runs the classical backend with the network's flow as the LK
+//! seeds ([`NetworkFlowPrior`], built by [`learned_odometry`]). The rest of this module is
+//! the direct use of the network:
+//!
 //! For each new frame the network estimates the dense flow `reference -> current` and the motion
 //! `ref_from_cur` (= `cam0_from_cam1`, rotation plus a unit translation direction: a monocular
 //! network cannot observe scale). Two ways to turn this into a pose, [`PoseSource`]:
@@ -20,8 +24,8 @@
 //! into the library with `include_bytes!` (so an installed binary needs no data files).
 
 use super::{
-    Correspondence, Odometry, OdometryError, OdometryEstimate, ScaleSource, TwoViewParams,
-    relative_pose_5pt,
+    Correspondence, GeometricConfig, GeometricOdometry, Odometry, OdometryError, OdometryEstimate,
+    ScaleSource, TwoViewParams, relative_pose_5pt,
 };
 use crate::flow::FlowError;
 use crate::formats::FlowField;
@@ -48,6 +52,12 @@ pub enum PoseSource {
     /// 5-point essential RANSAC on correspondences sampled from the predicted flow (head as
     /// fall-back).
     FlowEssential,
+    /// The classical backend guided by the flow: the flow from the previous frame seeds
+    /// [`GeometricOdometry`](super::GeometricOdometry)'s LK tracks and replaces them where LK
+    /// loses them ([`NetworkFlowPrior`]); its 5-point fit, triangulated scale chain and window
+    /// give the pose, with the `[geometric]` parameters. Large displacements are the
+    /// network's; sub-pixel accuracy and the monocular scale are the classical machinery's.
+    GuidedTracks,
 }
 
 /// Configuration of [`LearnedOdometry`].
@@ -114,7 +124,10 @@ struct Reference {
     world_from_cam_gt: Option<Se3>,
 }
 
-/// Odometry from the learned dual-task network (see the module documentation).
+/// Odometry from the learned dual-task network (see the module documentation), with the pose
+/// from the head or the 5-point fit on the flow ([`PoseSource::GuidedTracks`] is a
+/// [`GeometricOdometry`] instead, see [`learned_odometry`]; given here it runs as
+/// [`PoseSource::FlowEssential`]).
 pub struct LearnedOdometry {
     estimator: Estimator,
     cfg: LearnedConfig,
@@ -128,6 +141,114 @@ impl std::fmt::Debug for LearnedOdometry {
             .field("cfg", &self.cfg)
             .field("estimator", &self.estimator)
             .finish()
+    }
+}
+
+/// The network of `cfg` (its weights, or the embedded `tiny` ones) on the CPU, with its
+/// iterations, input size and threads.
+fn estimator(cfg: &LearnedConfig) -> Result<Estimator, OdometryError> {
+    let dev = Device::Cpu;
+    let net = match &cfg.weights {
+        Some(p) => crate::heads::DualTaskNet::load(p, None, &dev),
+        None => crate::heads::DualTaskNet::from_safetensors_bytes(
+            TINY_WEIGHTS,
+            Path::new(EMBEDDED_NAME),
+            None,
+            &dev,
+        ),
+    }
+    .map_err(|e| net_err(0, e))?;
+    let mut est = Estimator::new(net, &dev);
+    if let Some(i) = cfg.iters {
+        est = est.with_iters(i);
+    }
+    if let Some([w, h]) = cfg.input_size {
+        est = est.with_input_size(w, h).map_err(|e| net_err(0, e))?;
+    }
+    if let Some(t) = cfg.threads {
+        est = est.with_threads(t).map_err(|e| net_err(0, e))?;
+    }
+    Ok(est)
+}
+
+/// The backend that `learned.pose_source` names: [`LearnedOdometry`] for
+/// [`PoseSource::Head`] and [`PoseSource::FlowEssential`], [`GeometricOdometry`] with `geometric`
+/// and a [`NetworkFlowPrior`] for [`PoseSource::GuidedTracks`] (its ground-truth scale is set
+/// when either configuration asks for it).
+///
+/// # Errors
+/// [`OdometryError::Network`] (index 0) when the network cannot be loaded.
+pub fn learned_odometry(
+    learned: LearnedConfig,
+    geometric: GeometricConfig,
+) -> Result<Box<dyn Odometry>, OdometryError> {
+    Ok(match learned.pose_source {
+        PoseSource::GuidedTracks => {
+            let prior = NetworkFlowPrior::new(&learned)?;
+            let geometric = GeometricConfig {
+                ground_truth_scale: geometric.ground_truth_scale || learned.ground_truth_scale,
+                ..geometric
+            };
+            Box::new(GeometricOdometry::new(geometric).with_flow_prior(Box::new(prior)))
+        }
+        PoseSource::Head | PoseSource::FlowEssential => Box::new(LearnedOdometry::new(learned)?),
+    })
+}
+
+/// The network's flow from the previous frame into the current one, as the LK seeds of
+/// [`GeometricOdometry`](super::GeometricOdometry) ([`PoseSource::GuidedTracks`]). Each frame
+/// goes through the encoder once.
+pub struct NetworkFlowPrior {
+    estimator: Estimator,
+    previous: Option<EncodedFrame>,
+}
+
+impl std::fmt::Debug for NetworkFlowPrior {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("NetworkFlowPrior")
+            .field("estimator", &self.estimator)
+            .finish()
+    }
+}
+
+impl NetworkFlowPrior {
+    /// The prior of `cfg`'s network (`weights`, `iters`, `input_size` and `threads`; the other
+    /// fields are the pose's, not the flow's).
+    ///
+    /// # Errors
+    /// [`OdometryError::Network`] (index 0) for unreadable or mismatched weights or an invalid
+    /// input size.
+    pub fn new(cfg: &LearnedConfig) -> Result<Self, OdometryError> {
+        Ok(Self::from_estimator(estimator(cfg)?))
+    }
+
+    /// The prior of an existing estimator.
+    pub fn from_estimator(estimator: Estimator) -> Self {
+        Self {
+            estimator,
+            previous: None,
+        }
+    }
+}
+
+impl super::FlowPrior for NetworkFlowPrior {
+    fn flow_from_previous(&mut self, frame: &Frame) -> Result<Option<FlowField>, OdometryError> {
+        let image = frame.image.to_rgb();
+        let encoded = self
+            .estimator
+            .encode(&image, &frame.intrinsics)
+            .map_err(|e| net_err(frame.index, e))?;
+        let flow = match self.previous.as_ref() {
+            Some(prev) => Some(
+                self.estimator
+                    .estimate_encoded(prev, &encoded)
+                    .map_err(|e| net_err(frame.index, e))?
+                    .flow,
+            ),
+            None => None,
+        };
+        self.previous = Some(encoded);
+        Ok(flow)
     }
 }
 
@@ -187,28 +308,7 @@ impl LearnedOdometry {
     /// [`OdometryError::Network`] (index 0) for unreadable or mismatched weights or an invalid
     /// input size.
     pub fn new(cfg: LearnedConfig) -> Result<Self, OdometryError> {
-        let dev = Device::Cpu;
-        let net = match &cfg.weights {
-            Some(p) => crate::heads::DualTaskNet::load(p, None, &dev),
-            None => crate::heads::DualTaskNet::from_safetensors_bytes(
-                TINY_WEIGHTS,
-                Path::new(EMBEDDED_NAME),
-                None,
-                &dev,
-            ),
-        }
-        .map_err(|e| net_err(0, e))?;
-        let mut est = Estimator::new(net, &dev);
-        if let Some(i) = cfg.iters {
-            est = est.with_iters(i);
-        }
-        if let Some([w, h]) = cfg.input_size {
-            est = est.with_input_size(w, h).map_err(|e| net_err(0, e))?;
-        }
-        if let Some(t) = cfg.threads {
-            est = est.with_threads(t).map_err(|e| net_err(0, e))?;
-        }
-        Ok(Self::from_estimator(est, cfg))
+        Ok(Self::from_estimator(estimator(&cfg)?, cfg))
     }
 
     /// The backend around an existing estimator (`cfg.weights`, `iters`, `input_size` and

@@ -5,7 +5,9 @@
 //!   pose from kornia-3d's 5-point essential solver with RANSAC, scale from triangulation against
 //!   the previous step. It is the baseline every learned claim is measured against.
 //! - [`LearnedOdometry`] (feature `learned`): the dual-task network of module `heads` (flow
-//!   backbone + triple head), with the pose from the head or from the predicted flow.
+//!   backbone + triple head), with the pose from the head or from the predicted flow; or
+//!   [`GeometricOdometry`] with the network's flow as a [`FlowPrior`] of its tracks
+//!   ([`learned_odometry`], [`PoseSource::GuidedTracks`]).
 //!
 //! Each call reports the motion of the new frame relative to a *reference frame* that the backend
 //! names (the last frame at which it measured motion), so a backend can hold its reference while
@@ -20,9 +22,12 @@ mod lk;
 mod two_view;
 mod window;
 
-pub use geometric::{GeometricConfig, GeometricOdometry};
+pub use geometric::{FlowPrior, GeometricConfig, GeometricOdometry};
 #[cfg(feature = "learned")]
-pub use learned::{LearnedConfig, LearnedOdometry, PoseSource, TINY_WEIGHTS, flow_correspondences};
+pub use learned::{
+    LearnedConfig, LearnedOdometry, NetworkFlowPrior, PoseSource, TINY_WEIGHTS,
+    flow_correspondences, learned_odometry,
+};
 pub use two_view::{TwoViewError, TwoViewParams, TwoViewPose, relative_pose_5pt};
 
 use crate::formats::FlowField;

@@ -346,7 +346,7 @@ impl SlamBuilder {
                 OdometryKind::Learned => {
                     let mut c = self.config.learned.clone();
                     c.ground_truth_scale |= self.config.ground_truth_scale;
-                    Box::new(crate::odometry::LearnedOdometry::new(c)?) as Box<dyn Odometry>
+                    crate::odometry::learned_odometry(c, self.config.geometric.clone())?
                 }
                 #[cfg(not(feature = "learned"))]
                 OdometryKind::Learned => {
