@@ -13,8 +13,8 @@
 #   b  flow on VO pairs too: valid pixels only (occluded / out of view dropped), ground truth
 #      beyond 64 px dropped, per-pair normalised loss; half layered pairs so A is not forgotten;
 #      starts from phase A2's weights
-#   c  pose and place heads: the pose + place losses with detached head inputs (they cannot
-#      change the backbone), the flow loss keeps training the backbone; starts from phase B
+#   c  pose and place heads alone: the pose + place losses with detached head inputs and the
+#      flow loss off, so the backbone keeps phase B's flow; starts from phase B
 #
 # Every phase writes weights/train/phase-P.safetensors (inference weights), .ckpt (parameters,
 # AdamW moments and step: commit it, and `--resume` continues exactly on any machine) and
@@ -78,10 +78,13 @@ case "$phase" in
       "${photos[@]}")
     ;;
   c)
+    # The heads alone: the flow loss is off and the heads' inputs are detached, so the backbone
+    # (phase B's flow) does not change. A first phase C with the flow loss on (weight 1,
+    # 4 VO + 1 layered pairs per step) made the flow worse within 1000 steps
+    # (weights/train/README.md).
     prev="$dir/phase-b.safetensors"
-    recipe=(--lr 3e-4 --warmup 100 --batch 4 --layered 1 --layered-scale 0.6 --layered-bank 512 --max-flow 64
-      --normalised-flow-loss --places 4 --views 3 --loss-weights 1,1,1 --isolate-heads
-      --grayscale 0.3 "${photos[@]}")
+    recipe=(--lr 3e-4 --warmup 100 --batch 4 --layered 0 --layered-scale 0.6 --layered-bank 0 --places 4 --views 3
+      --loss-weights 0,1,1 --isolate-heads --grayscale 0.3 --eval-flo "$data/flow/flyingchairs")
     ;;
   *)
     echo "unknown phase '$phase' (a, a2, b or c)" >&2

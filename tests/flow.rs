@@ -463,14 +463,15 @@ fn learned_odometry_on_three_kitti_frames_is_finite_and_within_measured_bounds()
                 e.parallax_px,
                 e.inliers
             );
-            // Bounds measured with the shipped weights (2,400 steps) plus margin: head 0.13 /
-            // 0.13 deg and 5.6 / 3.9 deg; flow + 5-point 2.19 / 1.76 deg and 82.5 / 82.3 deg.
-            // These weak weights do no better than "no rotation, straight ahead" (the KITTI
-            // ground truth of these frames), and their flow gives a 5-point translation about
-            // perpendicular to the true one: see weights/tiny.provenance.md.
+            // Bounds: the errors measured with the shipped weights (phases A-C of
+            // scripts/train-tiny.sh) at this 320x96 input, about doubled: flow + 5-point 0.31 /
+            // 0.26 deg and 4.2 / 5.5 deg, head 0.24 / 0.39 deg and 11.8 / 11.7 deg (the head,
+            // trained on synthetic pairs only, is worse than "straight ahead" on KITTI; the
+            // weights shipped before gave a 5-point direction about perpendicular to the true
+            // one, 82 deg).
             let (max_rot, max_dir) = match source {
-                PoseSource::Head => (1.0, 25.0),
-                PoseSource::FlowEssential | PoseSource::GuidedTracks => (4.0, 100.0),
+                PoseSource::Head => (0.8, 24.0),
+                PoseSource::FlowEssential | PoseSource::GuidedTracks => (0.6, 11.0),
             };
             assert!(
                 rot_err < max_rot,
@@ -530,6 +531,55 @@ fn flow_guided_odometry_tracks_kitti_with_the_classical_accuracy() {
     let stages = odo.stage_ms();
     let prior_ms = stages.iter().find(|s| s.0 == "flow_prior").map(|s| s.1);
     assert!(prior_ms.is_some_and(|ms| ms > 0.0), "{stages:?}");
+}
+
+/// The shipped `tiny` flow, pinned: held-out synthetic pairs (the trainer's evaluation: 24 VO
+/// pairs on their valid pixels, 24 layered pairs at displacements x0.6, worlds never trained
+/// on) and the two real FlyingChairs pairs, each against zero flow.
+///
+/// Measured (`weights/tiny.provenance.md`): VO 4.636 / zero 14.246 px (0.325x), layered
+/// 1.964 / 5.639 px (0.348x), FlyingChairs 6.58 / 2.40 px (zero flow 6.05 / 4.51, OpenCV's DIS
+/// 8.22 / 1.59). Bounds: the measured ratios plus 0.03, and the FlyingChairs EPEs plus 5 %.
+/// The weights shipped before (2,400 steps) fail every bound: VO 14.72 px, layered 17.22 px.
+#[test]
+fn shipped_flow_beats_zero_flow_on_held_out_pairs_and_flyingchairs() {
+    const MAX_VO: f64 = 0.355;
+    const MAX_LAYERED: f64 = 0.378;
+    const MAX_FC0: f64 = 6.91;
+    const MAX_FC1: f64 = 2.52;
+    use flowloop::heads::{
+        SynthData, SynthDataConfig, TrainingData, evaluate_flow_net, evaluate_net, read_flow_pairs,
+    };
+    let net = shipped_net();
+    let dev = Device::Cpu;
+    let iters = net.config().flow.decoder.iters;
+    let mut data = SynthData::new(SynthDataConfig {
+        layered_scale: 0.6,
+        ..SynthDataConfig::default()
+    })
+    .unwrap();
+    let vo = evaluate_net(&net, &data.eval_pairs().unwrap(), iters, &dev).unwrap();
+    let layered = evaluate_flow_net(&net, &data.eval_flow_pairs().unwrap(), iters, &dev).unwrap();
+    eprintln!(
+        "held-out VO {:.3} / zero {:.3} px, layered {:.3} / zero {:.3} px",
+        vo.epe, vo.zero_epe, layered.epe, layered.zero_epe
+    );
+    assert_eq!((vo.pairs, layered.pairs), (24, 24));
+    assert!(vo.epe < MAX_VO * vo.zero_epe, "{vo:?}");
+    assert!(layered.epe < MAX_LAYERED * layered.zero_epe, "{layered:?}");
+    let chairs = read_flow_pairs(&common::shared_data("flow/flyingchairs")).unwrap();
+    let est = flowloop::heads::Estimator::new(shipped_net(), &dev);
+    let mut epe = Vec::new();
+    for (name, p) in &chairs {
+        let k = flowloop::synth::intrinsics_for(p.img0.width(), p.img0.height(), 90.0);
+        let out = est.estimate_images(&p.img0, &p.img1, &k).unwrap();
+        let e = out.flow.epe(&p.flow, None).unwrap();
+        eprintln!("FlyingChairs {name}: EPE {e:.3} px");
+        epe.push(e);
+    }
+    assert_eq!(epe.len(), 2);
+    assert!(epe[0] < MAX_FC0, "pair 0: {} px", epe[0]);
+    assert!(epe[1] < MAX_FC1, "pair 1: {} px", epe[1]);
 }
 
 /// The shipped weights as constants (inference: the fused kernels run).

@@ -869,7 +869,10 @@ fn blueprint_views_have_data_with_the_learned_backend() {
     let s = synth_recording("learned", &[paths::CAMERA, paths::FLOW]);
     assert_eq!(s["blueprints"], 1);
     let views = assert_views_have_data(&s);
-    assert_eq!(views, expected_views(true, false));
+    // The learned backend's default is the flow-guided geometric one: the network's flow
+    // carries most of these 13 m steps, but the tracking is still lost on some of them, so
+    // the event log is there too.
+    assert_eq!(views, expected_views(true, true));
     // Dense flow on every frame with an estimate (all but the first), images every frame.
     assert_eq!(rows(&s, paths::FLOW).len(), 29);
 }

@@ -44,7 +44,7 @@ pub use net::{
 pub use synth_data::{SynthData, SynthDataConfig};
 pub use train::{
     Batch, Checkpoint, EvalReport, FlowEvalReport, PairSample, PlaceBatch, StepLosses, TrainConfig,
-    Trainer, TrainingData, motion_from_poses,
+    Trainer, TrainingData, evaluate_flow_net, evaluate_net, motion_from_poses,
 };
 
 use crate::flow::{FlowConfig, FlowError};

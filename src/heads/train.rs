@@ -729,25 +729,7 @@ impl Trainer {
         pairs: &[FlowSample],
         iters: usize,
     ) -> Result<FlowEvalReport, FlowError> {
-        let mut r = FlowEvalReport::default();
-        let dev = &self.device;
-        for p in pairs {
-            let (w, h) = check_batch(&[(&p.img0, &p.img1, &p.flow)])?;
-            let t0 = images_tensor(&[&p.img0], dev)?;
-            let t1 = images_tensor(&[&p.img1], dev)?;
-            let (out, _, _) = self.net.flow_net().forward(&t0, &t1, iters, false)?;
-            let (gt, valid) = flow_tensors(&[&p.flow], dev)?;
-            let pred = out.final_flow()?.detach();
-            debug_assert_eq!(pred.dims4()?, (1, 2, h as usize, w as usize));
-            r.epe += end_point_error(&pred, &gt, Some(&valid))?;
-            r.zero_epe += end_point_error(&pred.zeros_like()?, &gt, Some(&valid))?;
-            r.pairs += 1;
-        }
-        if r.pairs > 0 {
-            r.epe /= r.pairs as f64;
-            r.zero_epe /= r.pairs as f64;
-        }
-        Ok(r)
+        evaluate_flow_net(&self.net, pairs, iters, &self.device)
     }
 
     /// Evaluates flow EPE and relative-pose errors on `pairs` (`iters` decoder iterations).
@@ -759,11 +741,44 @@ impl Trainer {
     }
 }
 
-/// Flow EPE (vs. zero-flow EPE) and relative-pose errors of `net` on `pairs`, one pair at a time.
+/// Mean flow EPE and zero-flow EPE of `net` on flow-only `pairs` (`iters` decoder iterations),
+/// over the pixels whose ground truth is known; the trainer's held-out layered evaluation.
 ///
 /// # Errors
 /// Data or tensor errors.
-pub(crate) fn evaluate_net(
+pub fn evaluate_flow_net(
+    net: &DualTaskNet,
+    pairs: &[FlowSample],
+    iters: usize,
+    dev: &Device,
+) -> Result<FlowEvalReport, FlowError> {
+    let mut r = FlowEvalReport::default();
+    for p in pairs {
+        let (w, h) = check_batch(&[(&p.img0, &p.img1, &p.flow)])?;
+        let t0 = images_tensor(&[&p.img0], dev)?;
+        let t1 = images_tensor(&[&p.img1], dev)?;
+        let (out, _, _) = net.flow_net().forward(&t0, &t1, iters, false)?;
+        let (gt, valid) = flow_tensors(&[&p.flow], dev)?;
+        let pred = out.final_flow()?.detach();
+        debug_assert_eq!(pred.dims4()?, (1, 2, h as usize, w as usize));
+        r.epe += end_point_error(&pred, &gt, Some(&valid))?;
+        r.zero_epe += end_point_error(&pred.zeros_like()?, &gt, Some(&valid))?;
+        r.pairs += 1;
+    }
+    if r.pairs > 0 {
+        r.epe /= r.pairs as f64;
+        r.zero_epe /= r.pairs as f64;
+    }
+    Ok(r)
+}
+
+/// Flow EPE (vs. zero-flow EPE, over the pixels whose ground truth is known: in view and not
+/// occluded for the synthetic VO pairs) and relative-pose errors of `net` on `pairs`, one pair
+/// at a time; the trainer's held-out evaluation.
+///
+/// # Errors
+/// Data or tensor errors.
+pub fn evaluate_net(
     net: &DualTaskNet,
     pairs: &[PairSample],
     iters: usize,

@@ -581,7 +581,7 @@ impl Odometry for GeometricOdometry {
                 parallax_px: parallax,
                 inliers: 0,
                 new_reference: true,
-                flow: None,
+                flow: prior.clone(),
                 correspondences,
             }));
         }
@@ -596,7 +596,7 @@ impl Odometry for GeometricOdometry {
                 parallax_px: parallax,
                 inliers: 0,
                 new_reference: false,
-                flow: None,
+                flow: prior.clone(),
                 correspondences,
             }));
         }
@@ -638,7 +638,7 @@ impl Odometry for GeometricOdometry {
                     parallax_px: parallax,
                     inliers: 0,
                     new_reference: false,
-                    flow: None,
+                    flow: prior.clone(),
                     correspondences,
                 }));
             }
@@ -750,7 +750,7 @@ impl Odometry for GeometricOdometry {
             parallax_px: parallax,
             inliers,
             new_reference: true,
-            flow: None,
+            flow: prior,
             correspondences,
         }))
     }

@@ -45,9 +45,7 @@ const EMBEDDED_NAME: &str = "<embedded weights/tiny.safetensors>";
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum PoseSource {
-    /// The triple head's regressed motion (the default: more accurate than the 5-point fit on
-    /// the shipped weights' flow, see `weights/tiny.provenance.md`).
-    #[default]
+    /// The triple head's regressed motion (paper A's VO output).
     Head,
     /// 5-point essential RANSAC on correspondences sampled from the predicted flow (head as
     /// fall-back).
@@ -57,6 +55,8 @@ pub enum PoseSource {
     /// loses them ([`NetworkFlowPrior`]); its 5-point fit, triangulated scale chain and window
     /// give the pose, with the `[geometric]` parameters. Large displacements are the
     /// network's; sub-pixel accuracy and the monocular scale are the classical machinery's.
+    /// The default: the most accurate of the three on real KITTI (`weights/tiny.provenance.md`).
+    #[default]
     GuidedTracks,
 }
 
@@ -102,7 +102,7 @@ impl Default for LearnedConfig {
             input_size: None,
             iters: None,
             threads: None,
-            pose_source: PoseSource::Head,
+            pose_source: PoseSource::GuidedTracks,
             sample_stride: 8,
             ransac_threshold_px: 1.0,
             ransac_iterations: 500,

@@ -113,9 +113,10 @@ pub struct OdometryEstimate {
     pub inliers: usize,
     /// True if this frame became the backend's new reference.
     pub new_reference: bool,
-    /// Dense optical flow from the reference to the current frame, for backends that compute it
-    /// (the learned one). The field may be coarser than the image; its vectors are in the field's
-    /// own pixel units. `None` for sparse backends.
+    /// Dense optical flow into the current frame, for backends that compute it: from the
+    /// reference ([`LearnedOdometry`]) or from the previous frame (the [`FlowPrior`] of a
+    /// flow-guided [`GeometricOdometry`]). The field may be coarser than the image; its vectors
+    /// are in the field's own pixel units. `None` for sparse backends.
     pub flow: Option<FlowField>,
     /// Sparse correspondences from the reference to the current frame behind the estimate (the
     /// geometric backend's tracks); empty for dense backends.

@@ -39,7 +39,8 @@ pub struct Args {
     #[arg(long)]
     config: Option<PathBuf>,
     /// Odometry backend: `geometric` (FAST + LK + 5-point, the default) or `learned` (the shipped
-    /// `tiny` network; `[learned]` in --config sets its input size, weights and pose source).
+    /// `tiny` network's flow guiding the geometric backend's tracks; `[learned]` in --config
+    /// sets its input size, weights and pose source: `guided_tracks`, `flow_essential` or `head`).
     #[arg(long)]
     odometry: Option<OdometryKind>,
     /// Loop closure: the retrieval descriptor, `student` (the distilled recognizer of
