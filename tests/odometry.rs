@@ -188,6 +188,25 @@ fn kitti_correspondences_match_inliers_and_parallax() {
     }
 }
 
+/// The ground-truth and the estimated `world_from_cam` of every frame of `frames`, the
+/// estimates chained from the first ground-truth pose.
+fn chain<E: std::fmt::Debug>(
+    odo: &mut GeometricOdometry,
+    frames: impl IntoIterator<Item = Result<flowloop::input::Frame, E>>,
+) -> (Vec<Se3>, Vec<Se3>) {
+    let (mut gt, mut est): (Vec<Se3>, Vec<Se3>) = (Vec::new(), Vec::new());
+    for frame in frames {
+        let frame = frame.unwrap();
+        gt.push(frame.world_from_cam.unwrap());
+        let w = match odo.track(&frame).unwrap() {
+            None => gt[0],
+            Some(e) => est[e.reference] * e.ref_from_cur,
+        };
+        est.push(w);
+    }
+    (gt, est)
+}
+
 /// Sim(3)-aligned KITTI drift and ATE of the geometric backend on a whole fixture, with the
 /// RANSAC seed `seed`.
 fn drift_and_ate(fixture: &str, frames: usize, seed: u64) -> (f64, f64, f64) {
@@ -198,16 +217,7 @@ fn drift_and_ate(fixture: &str, frames: usize, seed: u64) -> (f64, f64, f64) {
         seed,
         ..GeometricConfig::default()
     });
-    let (mut est, mut gt): (Vec<Se3>, Vec<Se3>) = (Vec::new(), Vec::new());
-    for frame in seq.take(frames) {
-        let frame = frame.unwrap();
-        gt.push(frame.world_from_cam.unwrap());
-        let w = match odo.track(&frame).unwrap() {
-            None => gt[0],
-            Some(e) => est[e.reference] * e.ref_from_cur,
-        };
-        est.push(w);
-    }
+    let (gt, est) = chain(&mut odo, seq.take(frames));
     let (r, e) = (Trajectory::from_poses(gt), Trajectory::from_poses(est));
     let run = |metric| {
         let cfg = EvalConfig {
@@ -306,16 +316,7 @@ fn fast_route_ate(prior: bool) -> (f64, usize) {
             previous: None,
         }));
     }
-    let (mut est, mut gt): (Vec<Se3>, Vec<Se3>) = (Vec::new(), Vec::new());
-    for frame in seq {
-        let frame = frame.unwrap();
-        gt.push(frame.world_from_cam.unwrap());
-        let w = match odo.track(&frame).unwrap() {
-            None => gt[0],
-            Some(e) => est[e.reference] * e.ref_from_cur,
-        };
-        est.push(w);
-    }
+    let (gt, est) = chain(&mut odo, seq);
     let cfg = EvalConfig {
         alignment: Alignment::Sim3,
         ..EvalConfig::default()
