@@ -176,7 +176,7 @@ enum Stage {
     Convert,
     /// The padded pyramid and its gradients.
     Pyramid,
-    /// The [`FlowPrior`]'s flow (0 without one).
+    /// The [`FlowPrior`]'s flow (not reported without one).
     FlowPrior,
     /// LK from the reference into the frame.
     LkForward,
@@ -389,11 +389,15 @@ fn follow(
             let p = fwd.next_pts[i];
             let back = bwd.next_pts[i];
             let fb2 = (back[0] - t.at_ref[0]).powi(2) + (back[1] - t.at_ref[1]).powi(2);
-            let inside = p[0] >= 0.0 && p[1] >= 0.0 && p[0] < w && p[1] < h;
-            (fwd.status[i] == 1 && bwd.status[i] == 1 && fb2 <= max_fb2 && inside)
+            (fwd.status[i] == 1 && bwd.status[i] == 1 && fb2 <= max_fb2 && inside(p, w, h))
                 .then_some((*t, p))
         })
         .collect())
+}
+
+/// True if `p` lies in a `w x h` image.
+fn inside(p: [f32; 2], w: f32, h: f32) -> bool {
+    p[0] >= 0.0 && p[1] >= 0.0 && p[0] < w && p[1] < h
 }
 
 fn median(mut v: Vec<f64>) -> Option<f64> {
@@ -539,9 +543,7 @@ impl Odometry for GeometricOdometry {
             followed.extend(
                 flow_tracks
                     .iter()
-                    .filter(|t| {
-                        t.last[0] >= 0.0 && t.last[1] >= 0.0 && t.last[0] < w && t.last[1] < h
-                    })
+                    .filter(|t| inside(t.last, w, h))
                     .map(|t| (*t, t.last)),
             );
         };
