@@ -328,7 +328,8 @@ fn fast_route_ate(prior: bool) -> (f64, usize) {
     (a.stats.rmse, odo.flow_track_frames())
 }
 
-/// Measured (release build): 40.30 m without the prior (LK loses the tracks on 42 frames),
+/// Measured (release build): 28.90 m without the prior (LK loses the tracks on 28 frames; 40.30 m
+/// before the backward LK call ran on the finest level alone),
 /// 2.58 m with it, 45 frames measured with the flow tracks (with the LK seeds moved by the
 /// true flow but no flow tracks, 18.7 m: the city at 320x240 gives 30-90 corners, too few for
 /// the 5-point fit on the frames where LK fails). Bounds: 3x the measured error with the

@@ -10,7 +10,9 @@
 //!    [`FlowPrior`] when the backend has one, e.g. the learned network's: displacements
 //!    beyond the pyramid's reach then start next to their answer), and kept only if
 //!    tracking back lands within
-//!    [`GeometricConfig::max_forward_backward_px`] of the start. Each frame's pyramid is built
+//!    [`GeometricConfig::max_forward_backward_px`] of the start. The backward call starts at
+//!    that start, so without a prior it runs on the finest levels only
+//!    ([`GeometricConfig::lk_backward_levels`]). Each frame's pyramid is built
 //!    once and every level padded by its replicated border, so every 21x21 window around a
 //!    point of the image takes kornia's interior fast path, and a track that leaves the image
 //!    is dropped (module `odometry::lk`);
@@ -66,6 +68,15 @@ pub struct GeometricConfig {
     pub fast_thresholds: Vec<f32>,
     /// Pyramid levels above the base for LK.
     pub lk_levels: usize,
+    /// Pyramid levels above the base for the backward LK call of the forward-backward check
+    /// (at most `lk_levels`; with a [`FlowPrior`] the call always runs on all `lk_levels`).
+    /// That call starts at the reference position it must return to, so a consistent track
+    /// needs no coarse level. 0 (the default) cut the backward call from 9.0 to 2.9 ms of a
+    /// 1241x376 KITTI 00 frame, with the same accuracy on KITTI 00 and 07 (median over RANSAC
+    /// seeds 0-4; `benches/vo_vs_opencv.sh`). With a flow prior the finest level alone passes
+    /// too many wrong tracks: on the synthetic `fast` route the flow-guided ATE rose from
+    /// 13.3 to 36.6 m.
+    pub lk_backward_levels: usize,
     /// Largest forward-backward tracking disagreement kept, pixels.
     pub max_forward_backward_px: f32,
     /// Median displacement below which the reference is kept, pixels.
@@ -98,6 +109,7 @@ impl Default for GeometricConfig {
             cell_size: 32,
             fast_thresholds: vec![20.0, 10.0, 5.0],
             lk_levels: 3,
+            lk_backward_levels: 0,
             max_forward_backward_px: 1.0,
             min_parallax_px: 1.5,
             ransac_threshold_px: 1.0,
@@ -354,11 +366,13 @@ fn lk_params(cfg: &GeometricConfig) -> PyrLKParams {
     }
 }
 
-/// Tracks every track from the reference into the current frame (forward, then back for the
-/// forward-backward check); returns the surviving tracks with their new positions.
+/// Tracks every track from the reference into the current frame (forward, then back on the
+/// levels `0..=backward_levels` for the forward-backward check); returns the surviving tracks
+/// with their new positions.
 fn follow(
     tracks: &[Track],
     cfg: &GeometricConfig,
+    backward_levels: usize,
     reference: &mut LkPyramid,
     cur: &mut LkPyramid,
     index: usize,
@@ -377,7 +391,12 @@ fn follow(
     let mut t = std::time::Instant::now();
     let fwd = lk_track(reference, cur, &prev_pts, &seeds, &params).map_err(err)?;
     lap(&mut lk_ms[0], &mut t); // Stage::LkForward
-    let bwd = lk_track(cur, reference, &fwd.next_pts, &prev_pts, &params).map_err(err)?;
+    // The backward call starts where it should end (module docs, step 1).
+    let back_params = PyrLKParams {
+        max_level: backward_levels,
+        ..params.clone()
+    };
+    let bwd = lk_track(cur, reference, &fwd.next_pts, &prev_pts, &back_params).map_err(err)?;
     lap(&mut lk_ms[1], &mut t); // Stage::LkBackward
     let (w, h) = cur.image_size();
     let (w, h) = (w as f32, h as f32);
@@ -527,9 +546,16 @@ impl Odometry for GeometricOdometry {
         };
         let ref_index = reference.index;
         let ref_gt = reference.world_from_cam_gt;
+        // A prior's seeds can start the forward call next to a wrong minimum, which a
+        // backward call on the finest level alone passes: with a prior it runs on all levels.
+        let backward_levels = match prior {
+            Some(_) => self.cfg.lk_levels,
+            None => self.cfg.lk_backward_levels.min(self.cfg.lk_levels),
+        };
         let mut followed = follow(
             &self.tracks,
             &self.cfg,
+            backward_levels,
             &mut reference.pyramid,
             &mut pyramid,
             frame.index,

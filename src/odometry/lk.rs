@@ -238,11 +238,11 @@ impl LkPyramid {
 }
 
 /// Tracks `pts` (pixels of `from`'s unpadded image) into `to`, starting at `seeds` (pixels of
-/// `to`), with kornia's LK and `params` (its `max_level` and border mode are set from the
-/// pyramids). Returns kornia's result in unpadded pixels.
+/// `to`), with kornia's LK and `params` on the pyramids' levels `0..=params.max_level` (at most
+/// all of them; the border mode is set here). Returns kornia's result in unpadded pixels.
 ///
-/// The pyramids are moved into kornia's precomputed structure for the call and moved back, so
-/// nothing is copied.
+/// The pyramids' levels are moved into kornia's precomputed structure for the call and moved
+/// back, so nothing is copied.
 ///
 /// # Errors
 /// Mismatched pyramids (different sizes or levels) or kornia's errors.
@@ -253,37 +253,49 @@ pub(crate) fn track(
     seeds: &[[f32; 2]],
     params: &PyrLKParams,
 ) -> Result<PyrLKResult, PyrLKError> {
+    if from.pad != to.pad || from.levels.len() != to.levels.len() {
+        return Err(PyrLKError::InvalidPrecomputedLevels {
+            expected_levels: from.levels.len(),
+            prev_levels: from.levels.len(),
+            next_levels: to.levels.len(),
+            grad_x_levels: from.grad_x.len(),
+            grad_y_levels: from.grad_y.len(),
+        });
+    }
     let off = from.pad as f32;
     let shift =
         |p: &[[f32; 2]]| -> Vec<[f32; 2]> { p.iter().map(|q| [q[0] + off, q[1] + off]).collect() };
     let (p, s) = (shift(pts), shift(seeds));
-    let pre = PyrLKPrecomputed {
+    // Levels `0..n` go to kornia, the coarser ones wait in `rest`.
+    let n = (params.max_level + 1).min(from.levels.len());
+    let mut pre = PyrLKPrecomputed {
         prev_pyr: std::mem::take(&mut from.levels),
         next_pyr: std::mem::take(&mut to.levels),
         grad_x_pyr: std::mem::take(&mut from.grad_x),
         grad_y_pyr: std::mem::take(&mut from.grad_y),
     };
+    let rest = [
+        pre.prev_pyr.split_off(n),
+        pre.next_pyr.split_off(n),
+        pre.grad_x_pyr.split_off(n),
+        pre.grad_y_pyr.split_off(n),
+    ];
     let params = PyrLKParams {
-        max_level: pre.prev_pyr.len().saturating_sub(1),
+        max_level: n.saturating_sub(1),
         use_initial_flow: true,
         border_mode: BorderMode::Reject,
         ..params.clone()
     };
-    let result = if from.pad == to.pad {
-        calc_optical_flow_pyr_lk_with_precomputed(&pre, &p, Some(&s), &params)
-    } else {
-        Err(PyrLKError::InvalidPrecomputedLevels {
-            expected_levels: pre.prev_pyr.len(),
-            prev_levels: pre.prev_pyr.len(),
-            next_levels: pre.next_pyr.len(),
-            grad_x_levels: pre.grad_x_pyr.len(),
-            grad_y_levels: pre.grad_y_pyr.len(),
-        })
-    };
+    let result = calc_optical_flow_pyr_lk_with_precomputed(&pre, &p, Some(&s), &params);
+    let [prev_rest, next_rest, gx_rest, gy_rest] = rest;
     from.levels = pre.prev_pyr;
+    from.levels.extend(prev_rest);
     to.levels = pre.next_pyr;
+    to.levels.extend(next_rest);
     from.grad_x = pre.grad_x_pyr;
+    from.grad_x.extend(gx_rest);
     from.grad_y = pre.grad_y_pyr;
+    from.grad_y.extend(gy_rest);
     let mut r = result?;
     for q in &mut r.next_pts {
         q[0] -= off;
@@ -366,6 +378,37 @@ mod tests {
                 assert!((a - b).abs() < 1e-6, "{w}x{h}: Iy {a} vs {b}");
             }
         }
+    }
+
+    /// A call on the finest levels only (the backward call of the forward-backward check)
+    /// recovers a small shift from a seed next to it, and leaves every level in place.
+    #[test]
+    fn a_call_on_fewer_levels_keeps_the_pyramid() {
+        let (w, h) = (320, 240);
+        let (dx, dy) = (0.6f32, -0.4f32);
+        let mut pa = LkPyramid::new(&texture(w, h, 0.0, 0.0), 3).unwrap();
+        let mut pb = LkPyramid::new(&texture(w, h, dx, dy), 3).unwrap();
+        let pts = [[160.0f32, 120.0], [80.5, 60.2]];
+        let fine = PyrLKParams {
+            max_level: 0,
+            ..PyrLKParams::default()
+        };
+        let r = track(&mut pa, &mut pb, &pts, &pts, &fine).unwrap();
+        for (p, q) in pts.iter().zip(&r.next_pts) {
+            let e = (q[0] - p[0] - dx).hypot(q[1] - p[1] - dy);
+            assert!(e < 0.05, "{p:?} -> {q:?}: error {e}");
+        }
+        assert_eq!((pa.max_level(), pb.max_level()), (3, 3));
+        assert_eq!((pa.grad_x.len(), pa.grad_y.len()), (4, 4));
+        // The coarse levels are back: a full call recovers a shift beyond level 0's reach.
+        let mut pc = LkPyramid::new(&texture(w, h, 12.0, 7.0), 3).unwrap();
+        let full = PyrLKParams {
+            max_level: 3,
+            ..PyrLKParams::default()
+        };
+        let r = track(&mut pa, &mut pc, &pts, &pts, &full).unwrap();
+        let e = (r.next_pts[0][0] - 172.0).hypot(r.next_pts[0][1] - 127.0);
+        assert!(e < 0.05, "full call: {:?}, error {e}", r.next_pts[0]);
     }
 
     /// A point tracked out of the image is lost, and a point whose seed is far outside is

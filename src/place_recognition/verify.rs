@@ -54,7 +54,7 @@ use crate::odometry::{TwoViewParams, relative_pose_5pt};
 use kornia_algebra::Vec3F64;
 use kornia_algebra::linalg::rigid::umeyama_f64;
 use kornia_image::{Image, ImageSize};
-use kornia_imgproc::features::{OrbDetector, match_descriptors};
+use kornia_imgproc::features::{OrbDetector, hamming_distance};
 use rand::Rng;
 use rand::SeedableRng;
 
@@ -355,8 +355,75 @@ impl KeyframeFeatures {
     }
 }
 
-fn hamming(a: &[u8; 32], b: &[u8; 32]) -> u32 {
-    a.iter().zip(b).map(|(x, y)| (x ^ y).count_ones()).sum()
+/// Mutual nearest-neighbour matching of ORB descriptors `a` against `b` with a distance cap and
+/// Lowe's ratio test: the matches of kornia's `match_descriptors(a, b, Some(max_hamming), true,
+/// Some(ratio))`, in the same order and with the same ties (first minimum), in one pass over
+/// the distance matrix instead of kornia's two (a forward and a cross-check pass, 40 % of a
+/// KITTI run with loop closing). Row blocks run in parallel; each keeps the best row of every
+/// column, merged in row order.
+fn mutual_matches(
+    a: &[[u8; 32]],
+    b: &[[u8; 32]],
+    max_hamming: u32,
+    ratio: f32,
+) -> Vec<(usize, usize)> {
+    use rayon::prelude::*;
+    const ROWS: usize = 64;
+    if a.is_empty() || b.is_empty() {
+        return Vec::new();
+    }
+    type Block = (Vec<(usize, u32, u32)>, Vec<(u32, usize)>);
+    let blocks: Vec<Block> = a
+        .par_chunks(ROWS)
+        .enumerate()
+        .map(|(c, rows)| {
+            // (distance, row) of each column's best row in this block.
+            let mut cols = vec![(u32::MAX, usize::MAX); b.len()];
+            let best: Vec<(usize, u32, u32)> = rows
+                .iter()
+                .enumerate()
+                .map(|(r, da)| {
+                    let i = c * ROWS + r;
+                    let (mut bj, mut bd, mut sd) = (0, u32::MAX, u32::MAX);
+                    for (j, (db, col)) in b.iter().zip(cols.iter_mut()).enumerate() {
+                        let d = hamming_distance(da, db);
+                        if d < bd {
+                            (sd, bd, bj) = (bd, d, j);
+                        } else if d < sd {
+                            sd = d;
+                        }
+                        if d < col.0 {
+                            *col = (d, i);
+                        }
+                    }
+                    (bj, bd, sd)
+                })
+                .collect();
+            (best, cols)
+        })
+        .collect();
+    let mut col_best = vec![(u32::MAX, usize::MAX); b.len()];
+    for (_, cols) in &blocks {
+        for (m, c) in col_best.iter_mut().zip(cols) {
+            if c.0 < m.0 {
+                *m = *c;
+            }
+        }
+    }
+    blocks
+        .iter()
+        .flat_map(|(best, _)| best)
+        .enumerate()
+        .filter(|&(i, &(j, d, second))| {
+            let denom = if second == 0 {
+                f32::EPSILON
+            } else {
+                second as f32
+            };
+            d <= max_hamming && col_best[j].1 == i && (ratio >= 1.0 || (d as f32) / denom < ratio)
+        })
+        .map(|(i, &(j, _, _))| (i, j))
+        .collect()
 }
 
 /// Epipolar-guided matching of two keyframes with a known relative pose (`x2 = R21 x1 + t21`):
@@ -401,7 +468,7 @@ fn epipolar_matches(
             if (line.dot(x2) / norm).abs() > thr {
                 continue;
             }
-            let d = hamming(&a.descriptors[i], &b.descriptors[j]);
+            let d = hamming_distance(&a.descriptors[i], &b.descriptors[j]);
             if d > params.max_hamming {
                 continue;
             }
@@ -782,18 +849,30 @@ fn verify_pair_uncapped(
     m: &KeyframeFeatures,
     params: &VerifyParams,
 ) -> Result<Verified, Rejection> {
-    let matches = match_descriptors(
+    let matches = mutual_matches(
         &m.descriptors,
         &q.descriptors,
-        Some(params.max_hamming),
-        true,
-        Some(params.ratio),
+        params.max_hamming,
+        params.ratio,
     );
     let seed = params.seed ^ ((q.frame_index as u64) << 32) ^ m.frame_index as u64;
     // Stage 2: the 5-point fit on all matches. It checks the rotation of the 3-D/3-D fit and
     // gives the rotation-only fallback; it is required only with `require_essential`.
     let enough = params.min_matches.max(8);
-    let two_view = if matches.len() >= enough {
+    // A 5-point fit cannot have more inliers than there are matches: a pair with fewer matches
+    // than the inliers it would need is decided without the RANSAC (the same outcome, most of
+    // the verification time of a wrong candidate).
+    let smaller = q.len().min(m.len()).max(1);
+    let needed_inliers = params
+        .min_inliers
+        .max((params.min_inlier_fraction * smaller as f64).ceil() as usize);
+    let two_view = if matches.len() < needed_inliers {
+        Err(format!(
+            "{} matches, fewer than the {needed_inliers} inliers needed ({:.3} of the keypoints)",
+            matches.len(),
+            params.min_inlier_fraction
+        ))
+    } else if matches.len() >= enough {
         let x1: Vec<[f64; 2]> = matches
             .iter()
             .map(|&(i, _)| [f64::from(m.keypoints[i][0]), f64::from(m.keypoints[i][1])])
@@ -817,7 +896,7 @@ fn verify_pair_uncapped(
         .map_err(|e| format!("{e} ({} matches)", matches.len()))
         .and_then(|tv| {
             let n = tv.inlier_count();
-            let fraction = n as f64 / q.len().min(m.len()).max(1) as f64;
+            let fraction = n as f64 / smaller as f64;
             if n < params.min_inliers || fraction < params.min_inlier_fraction {
                 Err(format!(
                     "{n} inliers of {} matches ({fraction:.3} of the keypoints)",
@@ -852,8 +931,7 @@ fn verify_pair_uncapped(
     let (im, iq) = (with_points(m), with_points(q));
     let dm: Vec<[u8; 32]> = im.iter().map(|&i| m.descriptors[i]).collect();
     let dq: Vec<[u8; 32]> = iq.iter().map(|&j| q.descriptors[j]).collect();
-    let point_matches =
-        match_descriptors(&dm, &dq, Some(params.max_hamming), true, Some(params.ratio));
+    let point_matches = mutual_matches(&dm, &dq, params.max_hamming, params.ratio);
     let pairs: Vec<Pair3> = point_matches
         .iter()
         .filter_map(|&(a, b)| {
@@ -1049,4 +1127,57 @@ fn verify_pair_uncapped(
         translation_measured: true,
         scale_measured: true,
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use kornia_imgproc::features::match_descriptors;
+    use rand_chacha::ChaCha8Rng;
+
+    /// `n` descriptors: random ones, and copies of `base` with a few bits flipped (true
+    /// matches), exact duplicates (ties) among them.
+    fn descriptors(n: usize, base: &[[u8; 32]], seed: u64) -> Vec<[u8; 32]> {
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        (0..n)
+            .map(|k| {
+                if k % 3 == 0 || base.is_empty() {
+                    std::array::from_fn(|_| rng.random())
+                } else if k % 7 == 1 && k > 0 {
+                    base[(k - 1) % base.len()]
+                } else {
+                    let mut d = base[k % base.len()];
+                    for _ in 0..rng.random_range(0..40) {
+                        let bit = rng.random_range(0..256);
+                        d[bit / 8] ^= 1 << (bit % 8);
+                    }
+                    d
+                }
+            })
+            .collect()
+    }
+
+    /// The one-pass matcher returns kornia's two-pass matches exactly, ties and edge sizes
+    /// included.
+    #[test]
+    fn mutual_matches_are_kornias_matches() {
+        let base = descriptors(500, &[], 1);
+        for (na, nb, max_h, ratio) in [
+            (500, 700, 64, 0.9),
+            (700, 500, 80, 0.8),
+            (130, 129, 256, 1.0),
+            (1, 40, 64, 0.9),
+            (40, 1, 64, 0.9),
+            (0, 10, 64, 0.9),
+        ] {
+            let a: Vec<[u8; 32]> = base.iter().copied().take(na).collect();
+            let b = descriptors(nb, &base, 2 + na as u64);
+            let ours = mutual_matches(&a, &b, max_h, ratio);
+            let theirs = match_descriptors(&a, &b, Some(max_h), true, Some(ratio));
+            assert_eq!(ours, theirs, "{na} x {nb}, max {max_h}, ratio {ratio}");
+            if na >= 100 {
+                assert!(ours.len() > na / 10, "{na} x {nb}: {} matches", ours.len());
+            }
+        }
+    }
 }
