@@ -863,13 +863,14 @@ fn verify_pair_uncapped(
     // than the inliers it would need is decided without the RANSAC (the same outcome, most of
     // the verification time of a wrong candidate).
     let smaller = q.len().min(m.len()).max(1);
-    let needed_inliers = params
-        .min_inliers
-        .max((params.min_inlier_fraction * smaller as f64).ceil() as usize);
-    let two_view = if matches.len() < needed_inliers {
+    let enough_inliers = |n: usize| {
+        n >= params.min_inliers && n as f64 / smaller as f64 >= params.min_inlier_fraction
+    };
+    let two_view = if !enough_inliers(matches.len()) {
         Err(format!(
-            "{} matches, fewer than the {needed_inliers} inliers needed ({:.3} of the keypoints)",
+            "{} matches, fewer than the inliers needed ({} and {:.3} of the keypoints)",
             matches.len(),
+            params.min_inliers,
             params.min_inlier_fraction
         ))
     } else if matches.len() >= enough {
@@ -897,7 +898,7 @@ fn verify_pair_uncapped(
         .and_then(|tv| {
             let n = tv.inlier_count();
             let fraction = n as f64 / smaller as f64;
-            if n < params.min_inliers || fraction < params.min_inlier_fraction {
+            if !enough_inliers(n) {
                 Err(format!(
                     "{n} inliers of {} matches ({fraction:.3} of the keypoints)",
                     matches.len()
