@@ -11,8 +11,8 @@
 #![allow(missing_docs, clippy::unwrap_used, clippy::expect_used)]
 
 use criterion::{Criterion, criterion_group, criterion_main};
-use flowloop::continual::mlp::PlaceMlp;
-use flowloop::continual::{Batch, BlackBox, reciprocal_rank, uniform_l1};
+use flowloop_continual::mlp::PlaceMlp;
+use flowloop_continual::{Batch, BlackBox, reciprocal_rank, uniform_l1};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use std::hint::black_box;
@@ -29,7 +29,7 @@ fn data() -> (Batch, Batch) {
     for _ in 0..B {
         let r = reciprocal_rank(&uniform_l1(D, &mut rng), 10);
         let mut p = vec![0.0; C];
-        p[flowloop::continual::batch::argmax(&r)] = 1.0;
+        p[flowloop_continual::batch::argmax(&r)] = 1.0;
         x.push(&r).unwrap();
         t.push(&p).unwrap();
     }
@@ -40,7 +40,7 @@ fn bench_train(c: &mut Criterion) {
     let (x, t) = data();
     let mut g = c.benchmark_group("train_step");
     g.sample_size(10);
-    let cfg = flowloop::continual::mlp::MlpConfig {
+    let cfg = flowloop_continual::mlp::MlpConfig {
         hidden: H,
         epochs: 0,
         min_steps: 20,

@@ -11,7 +11,7 @@
 //! Criterion prints throughput in elements/s: one element is one frame.
 
 use criterion::{Criterion, Throughput, criterion_group, criterion_main};
-use flowloop::synth::{
+use flowloop_synth::{
     Condition, SynthConfig, TrajectoryKind, World, flow_between, render, render_depth,
     trajectory_poses,
 };

@@ -10,7 +10,7 @@
 use anyhow::Result;
 use flowloop::input::Frame;
 use flowloop::pipeline::{SlamBuilder, SlamConfig};
-use flowloop::synth::{SynthConfig, SynthSequence, TrajectoryKind};
+use flowloop_synth::{SynthConfig, SynthSequence, TrajectoryKind};
 
 fn main() -> Result<()> {
     let camera = SynthSequence::new(&SynthConfig {

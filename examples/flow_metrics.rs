@@ -18,7 +18,8 @@ use anyhow::{Context, Result, bail};
 use candle_core::Device;
 use flowloop::formats::{FlowField, read_flo};
 use flowloop::geometry::{PinholeIntrinsics, Se3, Vec3};
-use flowloop::heads::{DualTaskNet, Estimator, SynthData, SynthDataConfig, TrainingData};
+use flowloop::heads::{DualTaskNet, Estimator, TrainingData};
+use flowloop_train::{SynthData, SynthDataConfig};
 use flowloop::input::KittiSequence;
 use flowloop::odometry::{TINY_WEIGHTS, TwoViewParams, flow_correspondences, relative_pose_5pt};
 use std::path::{Path, PathBuf};
@@ -152,7 +153,7 @@ fn chairs(est: &Estimator) -> Result<()> {
         let (i0, i1) = (read("img0")?, read("img1")?);
         let gt = read_flo(&dir.join(format!("{id}-gt.flo")))?;
         let (w, h) = i0.dimensions();
-        let k = flowloop::synth::intrinsics_for(w, h, 90.0);
+        let k = PinholeIntrinsics::from_hfov(w, h, 90.0);
         let t = Instant::now();
         let out = est.estimate_images(&i0, &i1, &k)?;
         let zero = FlowField::zeros(gt.width, gt.height);
@@ -226,14 +227,14 @@ fn layered(est: &Estimator, n: usize) -> Result<()> {
     let worlds: Vec<_> = cfg
         .eval_worlds
         .iter()
-        .map(|&s| std::sync::Arc::new(flowloop::synth::World::new(s)))
+        .map(|&s| std::sync::Arc::new(flowloop_synth::World::new(s)))
         .collect();
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(0x1a7e);
     let [w, h] = cfg.eval_size;
-    let k = flowloop::synth::intrinsics_for(w, h, 90.0);
+    let k = PinholeIntrinsics::from_hfov(w, h, 90.0);
     let (mut epe, mut zepe) = (0.0, 0.0);
     for _ in 0..n {
-        let p = flowloop::heads::layered_pair(&worlds, &mut rng, w, h).context("layered pair")?;
+        let p = flowloop_train::layered_pair(&worlds, &mut rng, w, h).context("layered pair")?;
         let out = est.estimate_images(&p.img0, &p.img1, &k)?;
         epe += out.flow.epe(&p.flow, None).unwrap_or(f64::NAN);
         zepe += FlowField::zeros(p.flow.width, p.flow.height)

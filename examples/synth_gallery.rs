@@ -8,7 +8,7 @@
 //! `DIR/depth.png` (inverse depth) and `DIR/mask.png` (flow mask), and prints the wall and CPU
 //! time of each render and of the flow (CPU time is the honest cost on a shared machine).
 
-use flowloop::synth::{
+use flowloop_synth::{
     Condition, SynthConfig, TrajectoryKind, World, flow_between, render, trajectory_poses,
 };
 use std::time::Instant;

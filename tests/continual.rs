@@ -5,9 +5,9 @@
 
 mod common;
 
-use flowloop::continual::embedding::{ClassProbabilityMap, GradientHistogram, ImageDescriptor};
-use flowloop::continual::sessions::{PlaceDataset, Session, SessionSet};
-use flowloop::continual::{
+use flowloop_continual::embedding::{ClassProbabilityMap, GradientHistogram, ImageDescriptor};
+use flowloop_continual::sessions::{PlaceDataset, Session, SessionSet};
+use flowloop_continual::{
     Access, Batch, BlackBox, ContinualError, FnBlackBox, GridPartition, QueryLog, SamplerConfig,
     Strategy, entropy, lowest_entropy, reciprocal_rank, reconstruct, uniform_l1,
 };
@@ -75,10 +75,10 @@ fn black_box_trait_offers_only_queries() {
 /// pseudo samples alone, and the log counts queries and transferred samples exactly.
 #[test]
 fn a_parameterless_black_box_teaches_through_queries_only() {
-    use flowloop::continual::mlp::{MlpConfig, PlaceMlp};
+    use flowloop_continual::mlp::{MlpConfig, PlaceMlp};
     let c = 12;
     let rule = FnBlackBox::new(move |x: &[f32]| {
-        let top = flowloop::continual::batch::argmax(x);
+        let top = flowloop_continual::batch::argmax(x);
         let mut p = vec![0.02 / (c - 1) as f32; c];
         p[top] = 0.98;
         p
@@ -87,7 +87,7 @@ fn a_parameterless_black_box_teaches_through_queries_only() {
         teacher: &dyn BlackBox,
         classes: &[usize],
         c: usize,
-    ) -> (flowloop::continual::PseudoSet, usize, usize) {
+    ) -> (flowloop_continual::PseudoSet, usize, usize) {
         let log = QueryLog::new(teacher);
         let mut rng = ChaCha8Rng::seed_from_u64(5);
         let cfg = SamplerConfig {
@@ -134,7 +134,7 @@ fn a_parameterless_black_box_teaches_through_queries_only() {
     let mut y = Vec::new();
     for _ in 0..300 {
         let r = reciprocal_rank(&uniform_l1(c, &mut rng), 4);
-        y.push(flowloop::continual::batch::argmax(&r));
+        y.push(flowloop_continual::batch::argmax(&r));
         x.push(&r).unwrap();
     }
     let acc = student.top1(&x, &y).unwrap();
@@ -295,7 +295,7 @@ fn entropy_strategy_keeps_the_lowest_entropy_candidates_of_each_class() {
     for c in 0..3 {
         let mut bin: Vec<&(Vec<f32>, Vec<f32>)> = seen
             .iter()
-            .filter(|(_, p)| flowloop::continual::batch::argmax(p) == c)
+            .filter(|(_, p)| flowloop_continual::batch::argmax(p) == c)
             .collect();
         assert!(
             bin.len() >= n,
@@ -367,7 +367,7 @@ fn replay_prior_and_mixup_use_only_the_access_they_are_given() {
         vec![1.0, 0.5, 0.0, 0.0, 0.0, 0.33, 0.0, 1.0, 0.5, 0.0, 0.33, 0.0],
     )
     .unwrap();
-    let mem = flowloop::continual::Memory::retain(&x, &[0, 1], 5, &mut rng).unwrap();
+    let mem = flowloop_continual::Memory::retain(&x, &[0, 1], 5, &mut rng).unwrap();
     let access = Access {
         memory: Some(&mem),
         prior_pool: None,
@@ -473,7 +473,7 @@ fn gradient_histogram_sees_orientation_and_ignores_brightness() {
 
 #[test]
 fn place_recognition_describers_plug_in_as_image_descriptors() {
-    use flowloop::continual::embedding::PlaceDescriber;
+    use flowloop_continual::embedding::PlaceDescriber;
     use flowloop::place_recognition::{Describer, PlaceError, RawDescriptor};
     let raw = RawDescriptor {
         width: 16,
@@ -522,7 +522,7 @@ fn toy_sessions(seed: u64) -> SessionSet {
     let protos: Vec<Vec<f32>> = (0..16)
         .map(|_| {
             let mut v: Vec<f32> = (0..dim).map(|_| rng.random_range(-1.0..1.0)).collect();
-            flowloop::continual::embedding::l2_normalise(&mut v);
+            flowloop_continual::embedding::l2_normalise(&mut v);
             v
         })
         .collect();
@@ -569,9 +569,9 @@ fn toy_sessions(seed: u64) -> SessionSet {
     }
 }
 
-fn toy_config(seed: u64) -> flowloop::continual::experiment::ExperimentConfig {
-    use flowloop::continual::experiment::ExperimentConfig;
-    use flowloop::continual::mlp::MlpConfig;
+fn toy_config(seed: u64) -> flowloop_continual::experiment::ExperimentConfig {
+    use flowloop_continual::experiment::ExperimentConfig;
+    use flowloop_continual::mlp::MlpConfig;
     ExperimentConfig {
         strategies: vec![Strategy::Entropy, Strategy::Replay],
         scenarios: 2,
@@ -599,7 +599,7 @@ fn toy_config(seed: u64) -> flowloop::continual::experiment::ExperimentConfig {
 
 #[test]
 fn experiment_is_deterministic_from_its_seed_and_learns_from_teachers() {
-    use flowloop::continual::experiment::run_experiment;
+    use flowloop_continual::experiment::run_experiment;
     let data = PlaceDataset::build(&toy_sessions(4), 4, 5).unwrap();
     assert_eq!(data.num_classes(), 16);
     assert_eq!(data.input_dim(), 16);
@@ -659,7 +659,7 @@ fn session_cache_round_trips_and_checks_its_key() {
 
 #[test]
 fn plot_draws_glyphs_and_series() {
-    use flowloop::continual::plot::{Panel, Series, draw_text, render_panels};
+    use flowloop_continual::plot::{Panel, Series, draw_text, render_panels};
     let mut img = image::RgbImage::from_pixel(20, 10, image::Rgb([255, 255, 255]));
     draw_text(&mut img, 1, 1, "7", [0, 0, 0], 1);
     // Glyph '7': top row full, then a diagonal down to column 1 (rows 0x1F,0x01,0x02,0x04,0x08,0x08,0x08).

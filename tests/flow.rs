@@ -547,9 +547,8 @@ fn shipped_flow_beats_zero_flow_on_held_out_pairs_and_flyingchairs() {
     const MAX_LAYERED: f64 = 0.378;
     const MAX_FC0: f64 = 6.91;
     const MAX_FC1: f64 = 2.52;
-    use flowloop::heads::{
-        SynthData, SynthDataConfig, TrainingData, evaluate_flow_net, evaluate_net, read_flow_pairs,
-    };
+    use flowloop::heads::{TrainingData, evaluate_flow_net, evaluate_net, read_flow_pairs};
+    use flowloop_train::{SynthData, SynthDataConfig};
     let net = shipped_net();
     let dev = Device::Cpu;
     let iters = net.config().flow.decoder.iters;
@@ -571,7 +570,7 @@ fn shipped_flow_beats_zero_flow_on_held_out_pairs_and_flyingchairs() {
     let est = flowloop::heads::Estimator::new(shipped_net(), &dev);
     let mut epe = Vec::new();
     for (name, p) in &chairs {
-        let k = flowloop::synth::intrinsics_for(p.img0.width(), p.img0.height(), 90.0);
+        let k = PinholeIntrinsics::from_hfov(p.img0.width(), p.img0.height(), 90.0);
         let out = est.estimate_images(&p.img0, &p.img1, &k).unwrap();
         let e = out.flow.epe(&p.flow, None).unwrap();
         eprintln!("FlyingChairs {name}: EPE {e:.3} px");
@@ -863,17 +862,17 @@ fn photo_bank_keeps_the_images_large_enough_at_full_and_half_size() {
     image::RgbImage::new(100, 50)
         .save(dir.path().join("small.png"))
         .unwrap();
-    let bank = flowloop::heads::photo_bank(&[dir.path().to_path_buf()], 150, 120).unwrap();
+    let bank = flowloop_train::photo_bank(&[dir.path().to_path_buf()], 150, 120).unwrap();
     let sizes: Vec<(u32, u32)> = bank.iter().map(|i| i.dimensions()).collect();
     assert_eq!(sizes, [(200, 150), (400, 300)]);
     // A grey photograph is grey in all three channels.
     assert_eq!(bank[1].get_pixel(7, 7).0, [90, 90, 90]);
-    let e = flowloop::heads::photo_bank(&[dir.path().to_path_buf()], 500, 100)
+    let e = flowloop_train::photo_bank(&[dir.path().to_path_buf()], 500, 100)
         .unwrap_err()
         .to_string();
     assert!(e.contains("no image is at least 500x100"), "{e}");
     let missing = dir.path().join("missing");
-    let e = flowloop::heads::photo_bank(&[missing], 10, 10)
+    let e = flowloop_train::photo_bank(&[missing], 10, 10)
         .unwrap_err()
         .to_string();
     assert!(e.contains("missing"), "{e}");

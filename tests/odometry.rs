@@ -269,8 +269,8 @@ fn kitti_07_drift_stays_below_the_measured_bounds() {
 /// oracle [`FlowPrior`](flowloop::odometry::FlowPrior) (the learned network's flow is one that
 /// estimates it).
 struct TrueFlowPrior {
-    world: std::sync::Arc<flowloop::synth::World>,
-    previous: Option<(Se3, flowloop::synth::DepthMap)>,
+    world: std::sync::Arc<flowloop_synth::World>,
+    previous: Option<(Se3, flowloop_synth::DepthMap)>,
 }
 
 impl flowloop::odometry::FlowPrior for TrueFlowPrior {
@@ -283,9 +283,9 @@ impl flowloop::odometry::FlowPrior for TrueFlowPrior {
             .expect("synthetic frames carry their pose");
         let k = frame.intrinsics;
         let flow = self.previous.as_ref().map(|(prev, depth)| {
-            flowloop::synth::flow_between(&self.world, &k, prev, depth, &pose).flow
+            flowloop_synth::flow_between(&self.world, &k, prev, depth, &pose).flow
         });
-        self.previous = Some((pose, flowloop::synth::render_depth(&self.world, &pose, &k)));
+        self.previous = Some((pose, flowloop_synth::render_depth(&self.world, &pose, &k)));
         Ok(flow)
     }
 }
@@ -296,7 +296,7 @@ impl flowloop::odometry::FlowPrior for TrueFlowPrior {
 fn fast_route_ate(prior: bool) -> (f64, usize) {
     use flowloop::eval::{Alignment, EvalConfig, MetricResult, evaluate_trajectories};
     use flowloop::geometry::Trajectory;
-    use flowloop::synth::{SynthConfig, SynthSequence, TrajectoryKind};
+    use flowloop_synth::{SynthConfig, SynthSequence, TrajectoryKind};
     let seq = SynthSequence::new(&SynthConfig {
         trajectory: TrajectoryKind::Fast,
         frames: 150,

@@ -1240,7 +1240,7 @@ mod synthetic_loop {
         DescriptorLoopCloser, KeyframeInfo, LoopCloser, LoopCloserParams, LoopClosure, LoopReport,
         LoopTruth, evaluate_loops,
     };
-    use flowloop::synth::{SynthConfig, SynthSequence, TrajectoryKind, World};
+    use flowloop_synth::{SynthConfig, SynthSequence, TrajectoryKind, World};
     use std::sync::Arc;
 
     pub(super) struct Run {
@@ -1455,7 +1455,7 @@ mod pipeline_loop {
         DescriptorLoopCloser, LoopCloser, LoopCloserParams, LoopClosure, LoopReport, LoopTruth,
         evaluate_loops,
     };
-    use flowloop::synth::{SynthConfig, SynthSequence, TrajectoryKind};
+    use flowloop_synth::{SynthConfig, SynthSequence, TrajectoryKind};
     use std::sync::{Arc, Mutex};
 
     /// Lets the test inspect the closer after the pipeline consumed it.

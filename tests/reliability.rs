@@ -2,7 +2,6 @@
 //! configuration files, degenerate runs, g2o files other solvers accept, and outputs that
 //! survive an interrupted or killed run.
 
-#![cfg(feature = "cli")]
 #![allow(clippy::unwrap_used, clippy::expect_used)]
 
 mod common;

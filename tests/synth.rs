@@ -10,7 +10,7 @@ use approx::assert_relative_eq;
 use flowloop::formats::{read_flo, read_npy_f32};
 use flowloop::geometry::{PinholeIntrinsics, Se3, Vec3};
 use flowloop::input::{FrameImage, FrameSource, TartanAirSequence};
-use flowloop::synth::{
+use flowloop_synth::{
     CityLayout, Condition, LOOP_CLOSURE_GAP, MASK_OCCLUDED, MASK_OUT_OF_VIEW, MASK_VALID, Material,
     Object, Shape, SynthConfig, SynthSequence, TrajectoryKind, World, flow_between, render,
     render_depth, trajectory_poses, write_tartanair,

@@ -84,12 +84,12 @@ pub struct Args {
 
 /// Runs `flowloop continual`.
 pub fn run(args: Args) -> Result<()> {
-    use flowloop::continual::embedding::{GradientHistogram, ImageDescriptor, PlaceDescriber};
-    use flowloop::continual::experiment::{ExperimentConfig, run_experiment};
-    use flowloop::continual::mlp::MlpConfig;
-    use flowloop::continual::sessions::PlaceDataset;
-    use flowloop::continual::synth_data::{SynthSessionsConfig, load_or_render};
-    use flowloop::continual::{SamplerConfig, Strategy};
+    use flowloop_continual::embedding::{GradientHistogram, ImageDescriptor, PlaceDescriber};
+    use flowloop_continual::experiment::{ExperimentConfig, run_experiment};
+    use flowloop_continual::mlp::MlpConfig;
+    use flowloop_continual::sessions::PlaceDataset;
+    use flowloop_continual::synth_data::{SynthSessionsConfig, load_or_render};
+    use flowloop_continual::{SamplerConfig, Strategy};
 
     let strategies = Strategy::parse_list(&args.strategies)?;
     if args.samples.is_empty() {
@@ -216,9 +216,9 @@ pub fn run(args: Args) -> Result<()> {
 }
 
 mod report {
-    use flowloop::continual::experiment::{ExperimentResult, StrategyResult};
-    use flowloop::continual::plot::{PALETTE, Panel, Series, render_panels};
-    use flowloop::continual::sessions::SessionSet;
+    use flowloop_continual::experiment::{ExperimentResult, StrategyResult};
+    use flowloop_continual::plot::{PALETTE, Panel, Series, render_panels};
+    use flowloop_continual::sessions::SessionSet;
     use std::fmt::Write as _;
 
     /// Paper C's reported order, best first (section 5.2, figures 5 and 6).

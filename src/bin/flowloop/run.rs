@@ -6,7 +6,7 @@ use flowloop::formats::PoseFormat;
 use flowloop::input::{FrameSource, ImageFolder, KittiSequence, TartanAirSequence};
 use flowloop::output::{TrajectoryObserver, TrajectoryObserverHandle};
 use flowloop::pipeline::{LoopClosureKind, OdometryKind, SlamBuilder, SlamConfig, evaluate_run};
-use flowloop::synth::{Condition, SynthConfig, SynthSequence, TrajectoryKind};
+use flowloop_synth::{Condition, SynthConfig, SynthSequence, TrajectoryKind};
 use indicatif::{ProgressBar, ProgressStyle};
 use std::path::PathBuf;
 use std::sync::Arc;

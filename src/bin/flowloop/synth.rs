@@ -1,7 +1,7 @@
 //! `flowloop synth`: render a synthetic sequence with ground truth in the TartanAir layout.
 
 use anyhow::{Context, Result};
-use flowloop::synth::{Condition, SynthConfig, TrajectoryKind, write_tartanair};
+use flowloop_synth::{Condition, SynthConfig, TrajectoryKind, write_tartanair};
 use indicatif::{ProgressBar, ProgressStyle};
 
 /// Arguments of `flowloop synth`.

@@ -6,9 +6,8 @@
 
 use anyhow::{Context, Result, bail};
 use candle_core::Device;
-use flowloop::heads::{
-    ModelConfig, SynthData, SynthDataConfig, TrainConfig, Trainer, TrainingData, read_flow_pairs,
-};
+use flowloop::heads::{ModelConfig, TrainConfig, Trainer, TrainingData, read_flow_pairs};
+use flowloop_train::{SynthData, SynthDataConfig};
 use indicatif::{ProgressBar, ProgressStyle};
 use std::io::Write;
 use std::path::{Path, PathBuf};

@@ -6,7 +6,7 @@ use flowloop::input::FrameImage;
 use flowloop::place_recognition::learned::session::{
     Progress, RunOptions, RunSummary, train_student, train_teachers,
 };
-use flowloop::place_recognition::learned::synth_data::{
+use flowloop_train::places::{
     SynthPlaces, Traversals, synth_place_bank, synth_traversals,
 };
 use flowloop::place_recognition::learned::{
@@ -15,7 +15,7 @@ use flowloop::place_recognition::learned::{
 };
 use flowloop::place_recognition::{Describer, PlaceError, RawDescriptor};
 use flowloop::place_recognition::{evaluate_recall, load_images};
-use flowloop::synth::{Condition, TrajectoryKind};
+use flowloop_synth::{Condition, TrajectoryKind};
 use std::path::PathBuf;
 use std::time::Instant;
 
