@@ -19,9 +19,9 @@ use candle_core::Device;
 use flowloop::formats::{FlowField, read_flo};
 use flowloop::geometry::{PinholeIntrinsics, Se3, Vec3};
 use flowloop::heads::{DualTaskNet, Estimator, TrainingData};
-use flowloop_train::{SynthData, SynthDataConfig};
 use flowloop::input::KittiSequence;
 use flowloop::odometry::{TINY_WEIGHTS, TwoViewParams, flow_correspondences, relative_pose_5pt};
+use flowloop_train::{SynthData, SynthDataConfig};
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 

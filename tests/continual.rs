@@ -5,13 +5,13 @@
 
 mod common;
 
+use flowloop::input::FrameImage;
 use flowloop_continual::embedding::{ClassProbabilityMap, GradientHistogram, ImageDescriptor};
 use flowloop_continual::sessions::{PlaceDataset, Session, SessionSet};
 use flowloop_continual::{
     Access, Batch, BlackBox, ContinualError, FnBlackBox, GridPartition, QueryLog, SamplerConfig,
     Strategy, entropy, lowest_entropy, reciprocal_rank, reconstruct, uniform_l1,
 };
-use flowloop::input::FrameImage;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use std::sync::Mutex;
@@ -29,11 +29,12 @@ fn close(a: &[f32], b: &[f32], tol: f32) -> bool {
 /// The trait body declares exactly one method, `query`, and no supertrait but `Send + Sync`
 /// (no `Any`, so no downcast back to the model). A method such as `parameters()` or
 /// `training_data()` added to the trait fails this test. The compile-fail doctests in
-/// `src/continual/blackbox.rs` show the same from the caller's side (`cargo test --doc`).
+/// `crates/flowloop-continual/src/blackbox.rs` show the same from the caller's side (`cargo test --doc`).
 #[test]
 fn black_box_trait_offers_only_queries() {
     let src = std::fs::read_to_string(
-        std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("src/continual/blackbox.rs"),
+        std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
+            .join("crates/flowloop-continual/src/blackbox.rs"),
     )
     .unwrap();
     let start = src.find("pub trait BlackBox").expect("trait declaration");
@@ -473,8 +474,8 @@ fn gradient_histogram_sees_orientation_and_ignores_brightness() {
 
 #[test]
 fn place_recognition_describers_plug_in_as_image_descriptors() {
-    use flowloop_continual::embedding::PlaceDescriber;
     use flowloop::place_recognition::{Describer, PlaceError, RawDescriptor};
+    use flowloop_continual::embedding::PlaceDescriber;
     let raw = RawDescriptor {
         width: 16,
         height: 8,

@@ -84,7 +84,7 @@ fn chains_odometry_and_places_keyframes_by_parallax() {
     let r = slam.finish();
     assert_eq!(r.keyframes, (0..30).step_by(3).collect::<Vec<_>>());
     assert_eq!(r.edges.len(), r.keyframes.len() - 1);
-    assert!(r.edges.iter().all(|e| !e.is_loop && e.to == e.from + 1));
+    assert!(r.edges.iter().all(|e| !e.is_loop() && e.to == e.from + 1));
     let gt = r.ground_truth.unwrap();
     for (a, b) in r.trajectory.poses().iter().zip(gt.poses()) {
         assert!((a.inverse() * *b).log().norm() < 1e-9);
@@ -476,7 +476,7 @@ fn assert_consistent(r: &flowloop::pipeline::SlamResult, frames: &[usize]) {
         "{:?}",
         r.keyframes
     );
-    let odometry: Vec<_> = r.edges.iter().filter(|e| !e.is_loop).collect();
+    let odometry: Vec<_> = r.edges.iter().filter(|e| !e.is_loop()).collect();
     assert_eq!(odometry.len(), r.keyframes.len() - 1);
     assert!(
         odometry
@@ -488,7 +488,7 @@ fn assert_consistent(r: &flowloop::pipeline::SlamResult, frames: &[usize]) {
         assert!(r.keyframes.contains(&l.query) && r.keyframes.contains(&l.matched));
     }
     assert_eq!(
-        r.edges.iter().filter(|e| e.is_loop).count(),
+        r.edges.iter().filter(|e| e.is_loop()).count(),
         r.loop_closures.len()
     );
 }

@@ -165,6 +165,12 @@ fn spatial_gate_matches_a_brute_force_filter() {
     let r2 = db.query(&q, &opts).expect("query");
     assert!(r2.iter().all(|m| m.id != moved));
     assert_eq!(r2.len(), reference.len() - 1);
+    // A non-finite position is never inside a gate.
+    let lost = reference[1].id;
+    db.set_position(lost, [f64::NAN, 0.0, 0.0]);
+    let r3 = db.query(&q, &opts).expect("query");
+    assert!(r3.iter().all(|m| m.id != lost));
+    assert_eq!(r3.len(), reference.len() - 2);
 }
 
 #[test]

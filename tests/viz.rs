@@ -314,7 +314,7 @@ impl GraphBackend for SpreadBackend {
         let e = edges
             .iter()
             .rev()
-            .find(|e| e.is_loop)
+            .find(|e| e.is_loop())
             .ok_or("no loop edge")?;
         let target = poses[e.from] * e.measurement;
         let correction = target * poses[e.to].inverse();
@@ -588,7 +588,7 @@ fn kitti_recording_holds_every_readme_entity_with_the_pipelines_values() {
     );
 
     // Loops: one marker and one segment per loop edge at the end, counts as in the result.
-    let loop_edges = result.edges.iter().filter(|e| e.is_loop).count();
+    let loop_edges = result.edges.iter().filter(|e| e.is_loop()).count();
     let markers = rows(&s, paths::LOOPS).last().unwrap()["Points3D:positions"]
         .as_array()
         .unwrap()

@@ -11,7 +11,7 @@
 //! and treats the query programs as free).
 //!
 //! ```compile_fail
-//! use flowloop::continual::BlackBox;
+//! use flowloop_continual::BlackBox;
 //! fn steal(teacher: &dyn BlackBox) {
 //!     // A black box offers no parameters, no layers, no training set:
 //!     let _ = teacher.parameters();
@@ -19,7 +19,7 @@
 //! ```
 //!
 //! ```compile_fail
-//! use flowloop::continual::BlackBox;
+//! use flowloop_continual::BlackBox;
 //! fn downcast(teacher: &dyn BlackBox) {
 //!     // Nor can it be turned back into the concrete model:
 //!     let any: &dyn std::any::Any = teacher;

@@ -16,10 +16,10 @@
 //! rendered at `width x height`, described by an [`ImageDescriptor`], and its bird's-eye
 //! position `(x, z)` is the camera centre.
 
-use flowloop::geometry::PinholeIntrinsics;
 use super::embedding::ImageDescriptor;
 use super::sessions::{Session, SessionSet};
 use super::{Batch, ContinualError};
+use flowloop::geometry::PinholeIntrinsics;
 use flowloop_synth::{Condition, TrajectoryKind, World, render, trajectory_poses};
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};

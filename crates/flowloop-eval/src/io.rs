@@ -12,11 +12,11 @@
 //! `se3_inverse` does.
 
 use super::EvalError;
+use flowloop_geometry::{Mat3, Se3, Trajectory, Vec3};
 use flowloop_io::formats::{
     FormatError, PoseFormat, data_lines, parse_floats, read_euroc, read_kitti_matrices,
     read_tartanair_poses, read_tum,
 };
-use flowloop_geometry::{Mat3, Se3, Trajectory, Vec3};
 use std::path::{Path, PathBuf};
 
 /// evo's default maximum timestamp difference for association, in seconds (`--t_max_diff`).

@@ -29,7 +29,7 @@ pub mod plot;
 pub mod report;
 pub mod tartan;
 
-pub use self::align::{Alignment, AlignmentTransform, Umeyama, align, umeyama};
+pub use self::align::{Alignment, AlignmentTransform, align};
 pub use self::io::{Association, PoseSeries, associate, detect_format, pair_up, read_poses};
 pub use self::loops::{LoopCriteria, LoopEvaluation, RunningLoopEvaluation, evaluate_loops};
 pub use self::metrics::{
@@ -38,10 +38,11 @@ pub use self::metrics::{
 };
 pub use self::place::{MatchOracle, PrCurve, PrPoint, ToleranceWindow, pr_curve, recall_at_n};
 pub use self::tartan::{TARTAN_LENGTHS, TartanOptions, TartanScore, tartanair};
+pub use flowloop_geometry::{Umeyama, UmeyamaError, umeyama};
 pub use flowloop_io::formats::PoseFormat;
 
-use flowloop_io::formats::FormatError;
 use flowloop_geometry::Trajectory;
+use flowloop_io::formats::FormatError;
 use serde::{Deserialize, Serialize};
 use std::path::{Path, PathBuf};
 
@@ -92,6 +93,12 @@ pub enum EvalError {
         /// The encoder's message.
         message: String,
     },
+}
+
+impl From<UmeyamaError> for EvalError {
+    fn from(e: UmeyamaError) -> Self {
+        Self::Degenerate(e.0)
+    }
 }
 
 /// Which metric to compute.

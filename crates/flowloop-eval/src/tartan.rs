@@ -24,9 +24,9 @@
 //!    [`segment_errors`]).
 
 use super::EvalError;
-use super::align::umeyama;
 use super::io::PoseSeries;
 use super::metrics::{KITTI_LENGTHS, rotation_angle, segment_errors};
+use flowloop_geometry::umeyama;
 use flowloop_geometry::{Mat3, Vec3};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;

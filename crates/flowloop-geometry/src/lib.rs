@@ -19,10 +19,12 @@ pub use nalgebra as na;
 mod camera;
 mod lie;
 mod trajectory;
+mod umeyama;
 
 pub use camera::{CameraError, Distortion, PinholeIntrinsics, intrinsics_layer};
 pub use lie::{Se3, Sim3, skew, so3_exp, so3_log, so3_right_jacobian, so3_right_jacobian_inv};
 pub use trajectory::Trajectory;
+pub use umeyama::{Umeyama, UmeyamaError, umeyama};
 
 /// 3-vector of `f64`.
 pub type Vec3 = na::Vector3<f64>;

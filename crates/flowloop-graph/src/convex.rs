@@ -21,11 +21,11 @@
 use super::PoseGraphError;
 use super::graph::{EdgeKind, PoseGraph};
 use super::variable::{PoseVariable, project_to_so2, project_to_so3};
-use flowloop_geometry::{Mat3, Vec3};
 use clarabel::algebra::CscMatrix;
 use clarabel::solver::{
     DefaultSettingsBuilder, DefaultSolver, IPSolver, SolverStatus, SupportedConeT,
 };
+use flowloop_geometry::{Mat3, Vec3};
 
 /// One affine row `Σ coef·x[idx] + constant`.
 struct Row {

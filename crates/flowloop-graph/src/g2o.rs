@@ -14,8 +14,8 @@
 use super::PoseGraphError;
 use super::graph::{Edge, EdgeKind, NodeId, PoseGraph, check_information};
 use super::variable::{PoseVariable, Se2};
-use flowloop_io::formats::{FormatError, QUATERNION_TOLERANCE, data_lines, parse_floats};
 use flowloop_geometry::{Quat, Se3, Vec3, na};
+use flowloop_io::formats::{FormatError, QUATERNION_TOLERANCE, data_lines, parse_floats};
 use std::collections::HashSet;
 use std::fmt::Write as _;
 use std::path::Path;

@@ -43,8 +43,8 @@ pub use world::{
 };
 pub use writer::{WriteSummary, write_tartanair};
 
-use flowloop_io::formats::FormatError;
 use flowloop_geometry::PinholeIntrinsics;
+use flowloop_io::formats::FormatError;
 use serde::{Deserialize, Serialize};
 use std::path::PathBuf;
 
@@ -207,4 +207,3 @@ impl SynthConfig {
         PinholeIntrinsics::from_hfov(self.width, self.height, self.hfov_deg)
     }
 }
-

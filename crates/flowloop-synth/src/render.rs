@@ -30,8 +30,8 @@
 use super::Condition;
 use super::shade::{Lighting, sensor_noise, shade, sky};
 use super::world::{NO_HINT, World, to_g};
-use flowloop_io::formats::FlowField;
 use flowloop_geometry::{PinholeIntrinsics, Se3, Vec3};
+use flowloop_io::formats::FlowField;
 use parry3d::math::{Mat3 as GMat3, Vector as GVec};
 use rayon::prelude::*;
 

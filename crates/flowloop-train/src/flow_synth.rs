@@ -16,12 +16,10 @@
 //!
 //! Everything is a function of `(seed, step)`: the batch of step `k` is the same in a resumed run.
 
-use crate::layered::{
-    Textures, layered_pair_from, layered_pair_scaled, photo_bank, texture_bank,
-};
-use flowloop::heads::{Batch, FlowSample, PairSample, PlaceBatch, TrainingData};
+use crate::layered::{Textures, layered_pair_from, layered_pair_scaled, photo_bank, texture_bank};
 use flowloop::flow::FlowError;
 use flowloop::geometry::{PinholeIntrinsics, Se3, Vec3, so3_exp};
+use flowloop::heads::{Batch, FlowSample, PairSample, PlaceBatch, TrainingData};
 use flowloop_synth::{Condition, TrajectoryKind, World, flow_between, render, trajectory_poses};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;

@@ -22,11 +22,11 @@
 //! large (20 %), so the network sees the sub-pixel to tens-of-pixels range that real 1/8-scale
 //! lookups need.
 
-use flowloop::geometry::PinholeIntrinsics;
 use flowloop::flow::FlowError;
-use flowloop::heads::FlowSample;
 use flowloop::formats::FlowField;
+use flowloop::geometry::PinholeIntrinsics;
 use flowloop::geometry::{Se3, Vec3, so3_exp};
+use flowloop::heads::FlowSample;
 use flowloop_synth::{Condition, World, render};
 use kornia_image::{Image, ImageSize};
 use kornia_imgproc::interpolation::InterpolationMode;

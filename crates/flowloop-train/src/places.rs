@@ -10,10 +10,10 @@
 //!   Query `i` and database image `j` are the same place when `|i - j| <= tolerance`.
 
 use flowloop::geometry::PinholeIntrinsics;
-use flowloop::place_recognition::learned::PlaceBank;
 use flowloop::geometry::Se3;
 use flowloop::input::FrameImage;
 use flowloop::place_recognition::PlaceError;
+use flowloop::place_recognition::learned::PlaceBank;
 use flowloop_synth::{Condition, TrajectoryKind, World, render, trajectory_poses};
 use rayon::prelude::*;
 

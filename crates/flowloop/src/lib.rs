@@ -8,6 +8,9 @@ pub use flowloop_graph as pose_graph;
 pub use flowloop_io::{formats, input};
 #[cfg(feature = "learned")]
 pub use flowloop_nn::{flow, heads};
+/// The `image` crate of [`input::FrameImage`], so that an embedder builds frames with the same
+/// version.
+pub use image;
 
 pub mod odometry;
 pub mod output;
@@ -15,3 +18,15 @@ pub mod pipeline;
 pub mod place_recognition;
 #[cfg(feature = "rerun")]
 pub mod viz;
+
+/// What a robot stack needs to push frames and read poses:
+/// `use flowloop::prelude::*;`.
+pub mod prelude {
+    pub use crate::geometry::{PinholeIntrinsics, Se3, Sim3, Trajectory};
+    pub use crate::input::{Frame, FrameImage, FrameSource};
+    pub use crate::odometry::{Odometry, OdometryEstimate};
+    pub use crate::pipeline::{
+        FrameOutput, Observer, PipelineError, Slam, SlamBuilder, SlamConfig, SlamResult,
+    };
+    pub use crate::place_recognition::{LoopCloser, LoopClosure};
+}

@@ -6,9 +6,6 @@ use flowloop::input::FrameImage;
 use flowloop::place_recognition::learned::session::{
     Progress, RunOptions, RunSummary, train_student, train_teachers,
 };
-use flowloop_train::places::{
-    SynthPlaces, Traversals, synth_place_bank, synth_traversals,
-};
 use flowloop::place_recognition::learned::{
     KdMode, LearnedDescriber, MixedSource, PlaceBank, PlaceSource, TeacherSet, TrainParams,
     VprNetConfig, load_networks,
@@ -16,6 +13,7 @@ use flowloop::place_recognition::learned::{
 use flowloop::place_recognition::{Describer, PlaceError, RawDescriptor};
 use flowloop::place_recognition::{evaluate_recall, load_images};
 use flowloop_synth::{Condition, TrajectoryKind};
+use flowloop_train::places::{SynthPlaces, Traversals, synth_place_bank, synth_traversals};
 use std::path::PathBuf;
 use std::time::Instant;
 

@@ -110,6 +110,76 @@ pub struct Frame {
     pub world_from_cam: Option<Se3>,
 }
 
+impl Frame {
+    /// A frame pushed through the API (a camera callback, a decoded video): `image` (an
+    /// [`image::GrayImage`], an [`image::RgbImage`] or a [`FrameImage`]) taken at `timestamp`
+    /// seconds by a camera with `intrinsics`, without ground truth.
+    ///
+    /// ```
+    /// use flowloop_geometry::PinholeIntrinsics;
+    /// use flowloop_io::input::Frame;
+    ///
+    /// let k = PinholeIntrinsics::new(500.0, 500.0, 320.0, 240.0, 640, 480)?;
+    /// let frame = Frame::new(0, 0.0, image::GrayImage::new(640, 480), k)?;
+    /// assert_eq!(frame.image.width(), 640);
+    /// // An image of another size than the intrinsics is refused.
+    /// assert!(Frame::new(1, 0.1, image::GrayImage::new(320, 240), k).is_err());
+    /// # Ok::<(), Box<dyn std::error::Error>>(())
+    /// ```
+    ///
+    /// # Errors
+    /// [`InputError::Frame`] if the image is empty, its size is not `intrinsics`' size, or
+    /// `timestamp` is not finite.
+    pub fn new(
+        index: usize,
+        timestamp: f64,
+        image: impl Into<FrameImage>,
+        intrinsics: PinholeIntrinsics,
+    ) -> Result<Self> {
+        let image = image.into();
+        let err = |message: String| InputError::Frame { index, message };
+        let (w, h) = (image.width(), image.height());
+        if w == 0 || h == 0 {
+            return Err(err(format!("image is empty ({w}x{h} pixels)")));
+        }
+        if (w, h) != (intrinsics.width, intrinsics.height) {
+            return Err(err(format!(
+                "image is {w}x{h}, but the intrinsics are for {}x{}",
+                intrinsics.width, intrinsics.height
+            )));
+        }
+        if !timestamp.is_finite() {
+            return Err(err(format!("time stamp {timestamp} is not finite")));
+        }
+        Ok(Self {
+            index,
+            timestamp,
+            image,
+            intrinsics,
+            world_from_cam: None,
+        })
+    }
+
+    /// This frame with the ground-truth pose `world_from_cam` (for evaluation).
+    #[must_use]
+    pub fn with_ground_truth(mut self, world_from_cam: Se3) -> Self {
+        self.world_from_cam = Some(world_from_cam);
+        self
+    }
+}
+
+impl From<image::GrayImage> for FrameImage {
+    fn from(img: image::GrayImage) -> Self {
+        Self::Gray(img)
+    }
+}
+
+impl From<image::RgbImage> for FrameImage {
+    fn from(img: image::RgbImage) -> Self {
+        Self::Rgb(img)
+    }
+}
+
 #[cfg(test)]
 mod fuzz_regressions {
     #![allow(clippy::unwrap_used)]

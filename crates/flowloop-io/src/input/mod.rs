@@ -64,6 +64,15 @@ pub enum InputError {
         /// What is missing or inconsistent.
         message: String,
     },
+    /// A frame built in memory ([`Frame::new`]) is inconsistent: an empty image, an image whose
+    /// size is not its intrinsics', or a non-finite time stamp.
+    #[error("frame {index}: {message}")]
+    Frame {
+        /// The frame's index.
+        index: usize,
+        /// What is wrong.
+        message: String,
+    },
     /// A source-specific decoding error (for example a bag message) at a byte offset.
     #[error("{path}: at byte {offset}: {message}")]
     Decode {

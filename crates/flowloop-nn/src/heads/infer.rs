@@ -9,10 +9,10 @@ use super::ModelConfig;
 use super::net::DualTaskNet;
 use super::train::se3_from_prediction;
 use crate::flow::{EncodedImage, FlowError};
-use flowloop_io::formats::FlowField;
-use flowloop_geometry::{PinholeIntrinsics, Se3};
-use flowloop_io::input::Frame;
 use candle_core::{Device, Tensor};
+use flowloop_geometry::{PinholeIntrinsics, Se3};
+use flowloop_io::formats::FlowField;
+use flowloop_io::input::Frame;
 use std::path::Path;
 
 /// An RGB image as a `[3, H, W]` tensor with values `2 v / 255 - 1`.

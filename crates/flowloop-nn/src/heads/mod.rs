@@ -32,11 +32,11 @@ mod train;
 pub use flops::{encoder_forward_flops, flow_forward_flops, head_forward_flops};
 pub use infer::{EncodedFrame, Estimator, PairEstimate, frame_to_tensor};
 pub use loss::{MsLossOutput, MultiSimilarity, mine_pairs, multi_similarity_loss, pose_loss};
-pub use sample::{FlowSample, read_flow_pairs};
 pub use net::{
     CONFIG_METADATA_KEY, DualTaskNet, PairOutput, intrinsics_tensor, safetensors_bytes,
     save_weights,
 };
+pub use sample::{FlowSample, read_flow_pairs};
 pub use train::{
     Batch, Checkpoint, EvalReport, FlowEvalReport, PairSample, PlaceBatch, StepLosses, TrainConfig,
     Trainer, TrainingData, evaluate_flow_net, evaluate_net, motion_from_poses,

@@ -7,9 +7,9 @@ use crate::flow::nn::Linear;
 use crate::flow::{
     EncodedImage, FlowError, FlowNet, FlowOutput, ParamStore, first_unused, strict_var_builder,
 };
-use flowloop_geometry::PinholeIntrinsics;
 use candle_core::{DType, Device, Module, Result, Tensor};
 use candle_nn::VarBuilder;
+use flowloop_geometry::PinholeIntrinsics;
 use std::collections::HashMap;
 use std::path::Path;
 

@@ -18,9 +18,9 @@ use super::{FlowSample, ModelConfig, frame_to_tensor};
 use crate::flow::{
     FlowError, ParamStore, SEQUENCE_GAMMA, end_point_error, normalised_sequence_loss, sequence_loss,
 };
-use flowloop_io::formats::FlowField;
-use flowloop_geometry::{PinholeIntrinsics, Se3, Vec3, so3_log};
 use candle_core::{DType, Device, Tensor, Var};
+use flowloop_geometry::{PinholeIntrinsics, Se3, Vec3, so3_log};
+use flowloop_io::formats::FlowField;
 use serde::{Deserialize, Serialize};
 use std::collections::{BTreeMap, HashMap};
 use std::path::Path;

@@ -5,8 +5,7 @@
 use super::{GraphBackend, GraphEdge, GraphError, GraphReport};
 use crate::geometry::Sim3;
 use crate::pose_graph::{
-    Edge, EdgeKind, GncParams, NodeId, PoseGraphSim3, Robust, Solver, SolverParams, Weighting,
-    chi2_99,
+    Edge, GncParams, NodeId, PoseGraphSim3, Robust, Solver, SolverParams, Weighting, chi2_99,
 };
 
 /// Levenberg-Marquardt on the Sim(3) keyframe graph, warm-started from the current poses, with
@@ -54,11 +53,7 @@ impl GraphBackend for Sim3GraphBackend {
                 to: NodeId(e.to as u64),
                 measurement: e.measurement,
                 information: e.information,
-                kind: if e.is_loop {
-                    EdgeKind::Loop
-                } else {
-                    EdgeKind::Odometry
-                },
+                kind: e.kind,
             })?;
         }
         let report = self

@@ -20,6 +20,7 @@ mod config;
 mod graph;
 mod observer;
 
+pub use crate::pose_graph::EdgeKind;
 pub use config::{ConfigError, KeyframePolicy, LoopClosureKind, OdometryKind, SlamConfig};
 pub use graph::Sim3GraphBackend;
 pub use observer::{Observer, StageTimings};
@@ -75,8 +76,15 @@ pub struct GraphEdge {
     pub measurement: Sim3,
     /// Information in the Sim(3) tangent `[rho; omega; sigma]`.
     pub information: Mat7,
-    /// True for loop closures, false for odometry.
-    pub is_loop: bool,
+    /// A loop closure or an odometry edge.
+    pub kind: EdgeKind,
+}
+
+impl GraphEdge {
+    /// Whether this edge is a loop closure.
+    pub fn is_loop(&self) -> bool {
+        self.kind == EdgeKind::Loop
+    }
 }
 
 /// What an optimisation of the keyframe graph did.
@@ -607,7 +615,7 @@ impl Slam {
                         to,
                         measurement: l.matched_from_query,
                         information: l.information,
-                        is_loop: true,
+                        kind: EdgeKind::Loop,
                     });
                 }
                 self.loops.extend(loop_closures.iter().cloned());
@@ -674,7 +682,7 @@ impl Slam {
                     to: id,
                     measurement: Sim3::from(rel),
                     information: odometry_information(),
-                    is_loop: false,
+                    kind: EdgeKind::Odometry,
                 });
                 prev.world_from_kf * Sim3::from(rel)
             }
@@ -762,7 +770,7 @@ impl Slam {
 /// # Errors
 /// [`PipelineError::Write`] if the file cannot be written or an edge names a missing node.
 pub fn write_graph_g2o(path: &std::path::Path, result: &SlamResult) -> Result<()> {
-    use crate::pose_graph::{Edge, EdgeKind, G2oGraph, NodeId, PoseGraph, write_g2o};
+    use crate::pose_graph::{Edge, G2oGraph, NodeId, PoseGraph, write_g2o};
     let se3 = |s: &Sim3| Se3::new(s.rotation, s.translation);
     let mut graph = PoseGraph::<Se3, 6>::new();
     for (i, p) in result.keyframe_poses.iter().enumerate() {
@@ -774,11 +782,7 @@ pub fn write_graph_g2o(path: &std::path::Path, result: &SlamResult) -> Result<()
             to: NodeId(e.to as u64),
             measurement: se3(&e.measurement),
             information: e.information.fixed_view::<6, 6>(0, 0).into_owned(),
-            kind: if e.is_loop {
-                EdgeKind::Loop
-            } else {
-                EdgeKind::Odometry
-            },
+            kind: e.kind,
         })?;
     }
     write_g2o(path, &G2oGraph::Se3(graph))?;

@@ -17,9 +17,10 @@
 //! - *Temporal exclusion*: entries whose timestamp lies within `window_s` of the query time are
 //!   skipped (a keyframe always looks like its recent neighbours; those are not loops).
 //! - *Spatial gating*: when entries carry an odometry position, only entries within `radius` of
-//!   a given centre are scored. The positions live in a parry3d BVH of point boxes (parry3d works
-//!   on `glam` `f32` vectors; positions are converted at this boundary) that is queried with the
-//!   cube around the centre, then checked against the sphere.
+//!   a given centre are scored. The gate is a linear scan of the positions (3 subtractions per
+//!   entry, about 10 us for 10,000 keyframes), exact in `f64`, and cheap next to the descriptor
+//!   scores of the entries it admits; a position update (after a pose-graph correction) costs
+//!   nothing.
 //!
 //! # File format (`.fvdb`, little-endian)
 //!
@@ -36,9 +37,6 @@
 use super::PlaceError;
 use super::topk::{Match, TopK, rank};
 use crate::formats::FormatError;
-use parry3d::bounding_volume::Aabb;
-use parry3d::math::Vector;
-use parry3d::partitioning::Bvh;
 use rayon::prelude::*;
 use std::path::Path;
 
@@ -149,7 +147,6 @@ pub struct DescriptorDatabase {
     dim: usize,
     data: Vec<f32>,
     meta: Vec<EntryMeta>,
-    bvh: Bvh,
 }
 
 impl std::fmt::Debug for DescriptorDatabase {
@@ -161,10 +158,6 @@ impl std::fmt::Debug for DescriptorDatabase {
     }
 }
 
-fn to_vector(p: &[f64; 3]) -> Vector {
-    Vector::new(p[0] as f32, p[1] as f32, p[2] as f32)
-}
-
 impl DescriptorDatabase {
     /// An empty database of `dim`-dimensional descriptors.
     pub fn new(dim: usize) -> Self {
@@ -172,7 +165,6 @@ impl DescriptorDatabase {
             dim,
             data: Vec::new(),
             meta: Vec::new(),
-            bvh: Bvh::new(),
         }
     }
 
@@ -238,17 +230,7 @@ impl DescriptorDatabase {
         let id = self.meta.len();
         self.data.extend_from_slice(&v);
         self.meta.push(meta);
-        if let Some(p) = meta.position {
-            self.insert_position(id, &p);
-        }
         Ok(id)
-    }
-
-    fn insert_position(&mut self, id: usize, p: &[f64; 3]) {
-        let v = to_vector(p);
-        if v.is_finite() {
-            self.bvh.insert(Aabb::new(v, v), id as u32);
-        }
     }
 
     /// Updates the position of entry `id` (after a pose-graph correction). Unknown ids are
@@ -256,7 +238,6 @@ impl DescriptorDatabase {
     pub fn set_position(&mut self, id: usize, position: [f64; 3]) {
         if let Some(m) = self.meta.get_mut(id) {
             m.position = Some(position);
-            self.insert_position(id, &position);
         }
     }
 
@@ -275,28 +256,23 @@ impl DescriptorDatabase {
                 return false;
             };
             let d2: f64 = (0..3).map(|i| (p[i] - g.center[i]).powi(2)).sum();
-            if d2 > g.radius * g.radius {
+            // A non-finite position (or centre) is never inside the gate.
+            if d2.is_nan() || d2 > g.radius * g.radius {
                 return false;
             }
         }
         true
     }
 
-    /// Ids that pass the spatial gate (from the BVH), sorted; `None` when there is no gate.
+    /// Ids that pass the spatial gate (and the other filters), sorted; `None` when there is no
+    /// gate.
     fn gated_ids(&self, opts: &QueryOptions) -> Option<Vec<usize>> {
-        let g = opts.spatial?;
-        let c = to_vector(&g.center);
-        let r = g.radius as f32;
-        let aabb = Aabb::new(c - Vector::splat(r), c + Vector::splat(r));
-        let mut ids: Vec<usize> = self
-            .bvh
-            .intersect_aabb(&aabb)
-            .map(|i| i as usize)
-            .filter(|&i| self.admits(i, opts))
-            .collect();
-        ids.sort_unstable();
-        ids.dedup();
-        Some(ids)
+        opts.spatial?;
+        Some(
+            (0..self.meta.len())
+                .filter(|&i| self.admits(i, opts))
+                .collect(),
+        )
     }
 
     /// The `opts.k` entries most similar to `query` (normalised here), best first.
@@ -578,11 +554,6 @@ impl DescriptorDatabase {
                     base + i * dim * 4,
                     format!("descriptor {i} is not a finite unit vector (squared norm {n2})"),
                 ));
-            }
-        }
-        for i in 0..n {
-            if let Some(p) = db.meta[i].position {
-                db.insert_position(i, &p);
             }
         }
         Ok(db)

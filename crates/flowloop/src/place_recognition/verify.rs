@@ -1,7 +1,7 @@
 //! Geometric verification of loop candidates with kornia-rs ORB features, kornia-3d's 5-point
 //! essential solver ([`relative_pose_5pt`]) and a 3-D/3-D fit of the scale and translation length
-//! (or a full Sim(3) by kornia-algebra's Umeyama, as in ORB-SLAM's Sim3 solver, when the 5-point
-//! stage is not required).
+//! (or a full Sim(3) by Umeyama ([`crate::geometry::umeyama`]), as in ORB-SLAM's Sim3 solver,
+//! when the 5-point stage is not required).
 //!
 //! # Keyframe features
 //!
@@ -52,7 +52,6 @@ use super::PlaceError;
 use crate::geometry::{Mat3, Mat7, PinholeIntrinsics, Quat, Se3, Sim3, Vec3};
 use crate::odometry::{TwoViewParams, relative_pose_5pt};
 use kornia_algebra::Vec3F64;
-use kornia_algebra::linalg::rigid::umeyama_f64;
 use kornia_image::{Image, ImageSize};
 use kornia_imgproc::features::{OrbDetector, hamming_distance};
 use rand::Rng;
@@ -518,10 +517,6 @@ fn mat3_to_kornia(m: &Mat3) -> kornia_algebra::Mat3F64 {
     ])
 }
 
-fn mat3_from_kornia(m: &kornia_algebra::Mat3F64) -> Mat3 {
-    Mat3::from_column_slice(&m.0.to_cols_array())
-}
-
 /// Pixel distance between the projection of `p` and `(u, v)`; `None` behind the camera.
 fn reprojection(k: &PinholeIntrinsics, p: &Vec3, u: f64, v: f64) -> Option<f64> {
     let (pu, pv) = k.project(p)?;
@@ -557,15 +552,12 @@ fn fit_scale_and_length<'a>(
 
 /// Sim(3) `dst ≈ s R src + t` by Umeyama.
 fn umeyama_sim3(src: &[Vec3], dst: &[Vec3]) -> Option<Sim3> {
-    let a: Vec<Vec3F64> = src.iter().map(|p| Vec3F64::new(p.x, p.y, p.z)).collect();
-    let b: Vec<Vec3F64> = dst.iter().map(|p| Vec3F64::new(p.x, p.y, p.z)).collect();
-    let (r, t, s) = umeyama_f64(&a, &b, true).ok()?;
-    if !(s.is_finite() && s > 0.0) {
+    let fit = crate::geometry::umeyama(src, dst, true).ok()?;
+    if !(fit.scale.is_finite() && fit.scale > 0.0) {
         return None;
     }
-    let r = mat3_from_kornia(&r);
-    let rot = Quat::from_matrix(&r);
-    let sim = Sim3::new(rot, Vec3::new(t.x, t.y, t.z), s);
+    let rot = Quat::from_matrix(&fit.rotation);
+    let sim = Sim3::new(rot, fit.translation, fit.scale);
     sim.translation.iter().all(|x| x.is_finite()).then_some(sim)
 }
 

@@ -53,7 +53,7 @@ const LOOP_SERIES: [(&str, &str, [u8; 3]); 2] = [
 /// the Sim(3) ATE, so that the map shows the estimate against the ground truth at its scale.
 /// `gt` unchanged when the fit is degenerate (fewer than 3 frames, or collinear ones).
 fn in_run_frame(gt: &[Vec3], x: &[Vec3], y: &[Vec3]) -> Vec<Vec3> {
-    match crate::eval::umeyama(x, y, true) {
+    match crate::geometry::umeyama(x, y, true) {
         Ok(u) if x.len() >= 3 && u.scale.is_finite() && u.scale > 0.0 => {
             gt.iter().map(|g| u.transform_point(g)).collect()
         }
@@ -614,7 +614,7 @@ impl RerunObserver {
         let mut markers = Vec::new();
         let mut strips = Vec::new();
         let mut colors = Vec::new();
-        for (i, e) in edges.iter().enumerate().filter(|(_, e)| e.is_loop) {
+        for (i, e) in edges.iter().enumerate().filter(|(_, e)| e.is_loop()) {
             let (Some(m), Some(now), Some(q)) = (
                 keyframe_poses.get(e.from),
                 keyframe_poses.get(e.to),
@@ -771,7 +771,7 @@ impl RerunObserver {
             items.push(("ground truth (aligned)", GROUND_TRUTH_COLOR));
         }
         items.push(("odometry only", ODOMETRY_COLOR));
-        if result.edges.iter().any(|e| e.is_loop) {
+        if result.edges.iter().any(|e| e.is_loop()) {
             items.push(("loop closure", LOOP_COLOR));
         }
         if !result.rejected_edges.is_empty() {
@@ -856,10 +856,7 @@ impl Observer for RerunObserver {
         }
         self.frame_indices.push(out.index);
         self.odometry.push(out.odometry_world_from_cam.translation);
-        self.log(
-            paths::CAMERA,
-            &transform_se3(&out.world_from_cam),
-        );
+        self.log(paths::CAMERA, &transform_se3(&out.world_from_cam));
         if let Some(m) = &self.map {
             self.log(
                 paths::MAP_CAMERA,

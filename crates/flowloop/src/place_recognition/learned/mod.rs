@@ -41,7 +41,8 @@ use std::path::{Path, PathBuf};
 
 /// The shipped student (`weights/vpr/student.safetensors`, 0.4 MB), compiled into the library
 /// so that an installed binary needs no data files; [`LearnedDescriber::shipped_student`].
-pub static STUDENT_WEIGHTS: &[u8] = include_bytes!("../../../../../weights/vpr/student.safetensors");
+pub static STUDENT_WEIGHTS: &[u8] =
+    include_bytes!("../../../../../weights/vpr/student.safetensors");
 
 /// Default location of the shipped weights (in the source tree).
 pub fn default_weights_dir() -> PathBuf {
