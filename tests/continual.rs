@@ -659,18 +659,8 @@ fn session_cache_round_trips_and_checks_its_key() {
 }
 
 #[test]
-fn plot_draws_glyphs_and_series() {
-    use flowloop_continual::plot::{Panel, Series, draw_text, render_panels};
-    let mut img = image::RgbImage::from_pixel(20, 10, image::Rgb([255, 255, 255]));
-    draw_text(&mut img, 1, 1, "7", [0, 0, 0], 1);
-    // Glyph '7': top row full, then a diagonal down to column 1 (rows 0x1F,0x01,0x02,0x04,0x08,0x08,0x08).
-    let rows = [0x1F, 0x01, 0x02, 0x04, 0x08, 0x08, 0x08];
-    for (r, bits) in rows.iter().enumerate() {
-        for c in 0..5 {
-            let on = img.get_pixel(1 + c, 1 + r as u32).0 == [0, 0, 0];
-            assert_eq!(on, bits & (1 << (4 - c)) != 0, "row {r} col {c}");
-        }
-    }
+fn plot_draws_series_legends_and_text() {
+    use flowloop::eval::plot::{Panel, Series, render_panels, write_panels};
     let panel = Panel {
         title: "t".into(),
         x_label: "n".into(),
@@ -683,9 +673,32 @@ fn plot_draws_glyphs_and_series() {
             points: vec![(1.0, 0.1), (10.0, 0.3)],
         }],
     };
-    let img = render_panels(&[panel.clone(), panel], 300, 200);
+    let img = render_panels(&[panel.clone(), panel.clone()], 300, 200).unwrap();
     assert_eq!(img.dimensions(), (600, 200));
-    let red = img.pixels().filter(|p| p.0 == [200, 10, 10]).count();
-    // Two panels, each with a line, two 7x7 markers and a legend swatch.
-    assert!(red > 2 * (2 * 49 + 98), "{red} series pixels");
+    let red = |img: &image::RgbImage, x0: u32, x1: u32| {
+        img.enumerate_pixels()
+            .filter(|(x, _, p)| (x0..x1).contains(x) && p.0 == [200, 10, 10])
+            .count()
+    };
+    // Each panel: a 2-px line across most of the plot, two 7x7 markers and a legend swatch.
+    for (x0, x1) in [(0, 300), (300, 600)] {
+        assert!(
+            red(&img, x0, x1) > 2 * 150 + 2 * 49,
+            "{} series pixels",
+            red(&img, x0, x1)
+        );
+    }
+    // Text (title, tick labels, axis labels, legend) is drawn with the embedded font.
+    let dark = img.pixels().filter(|p| p.0.iter().all(|&c| c < 80)).count();
+    assert!(dark > 300, "{dark} dark pixels");
+    // SVG by the extension: the same panels as vector paths and text elements.
+    let dir = common::tempdir();
+    let svg = dir.path().join("plot.svg");
+    write_panels(&svg, &[panel], 300, 200).unwrap();
+    let text = std::fs::read_to_string(&svg).unwrap();
+    assert!(
+        text.starts_with("<svg") && text.contains(">top-1<"),
+        "{}",
+        &text[..200]
+    );
 }

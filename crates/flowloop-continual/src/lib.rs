@@ -32,7 +32,6 @@ pub mod experiment;
 pub mod grid;
 pub mod memory;
 pub mod mlp;
-pub mod plot;
 pub mod sampling;
 pub mod sessions;
 pub mod synth_data;

@@ -15,16 +15,21 @@
 //!    chosen along the aligned estimate as evo does by default, or along the reference), KITTI
 //!    segment drift, or the TartanAir evaluator convention (which aligns and scales in its own
 //!    way, see [`tartan`]).
-//! 5. Report ([`report`]): a text table or JSON, and a PNG plot ([`plot`]).
+//! 5. Report ([`report`]): a text table or JSON, and a PNG or SVG plot (`plot`, feature `plot`).
 //!
 //! Every formula is in the docs of the submodule that implements it: [`io`], [`align`](mod@align),
 //! [`metrics`], [`tartan`], [`place`], [`loops`].
+//!
+//! # Features
+//! - `plot` (default): the `plot` module, on plotters (bitmap and SVG backends, an embedded
+//!   DejaVu Sans subset for PNG text). `flowloop` turns it off unless its own `plot` feature is on.
 
 pub mod align;
 pub mod io;
 pub mod loops;
 pub mod metrics;
 pub mod place;
+#[cfg(feature = "plot")]
 pub mod plot;
 pub mod report;
 pub mod tartan;

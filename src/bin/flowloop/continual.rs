@@ -31,7 +31,7 @@ pub struct Args {
     /// Also write the JSON results to this file (whatever `--json` says).
     #[arg(long)]
     save_json: Option<PathBuf>,
-    /// Write the top-1 vs transfer-cost plot (PNG).
+    /// Write the top-1 vs transfer-cost plot (PNG, or SVG for a `.svg` path).
     #[arg(long)]
     plot: Option<PathBuf>,
     /// Image descriptor under the class-probability-map embedding: `hog` (the gradient-histogram
@@ -176,10 +176,8 @@ pub fn run(args: Args) -> Result<()> {
     let result = run_experiment(&data, &cfg, &mut |msg| eprintln!("{msg}"))?;
 
     if let Some(path) = &args.plot {
-        let img = report::plot(&result, args.stage_n);
-        flowloop::formats::create_parent_dirs(path)?;
-        img.save(path)
-            .with_context(|| format!("writing {}", path.display()))?;
+        let panels = report::plot_panels(&result, args.stage_n);
+        flowloop::eval::plot::write_panels(path, &panels, 560, 420)?;
         eprintln!("plot written to {}", path.display());
     }
     if args.json || args.save_json.is_some() {
@@ -216,8 +214,8 @@ pub fn run(args: Args) -> Result<()> {
 }
 
 mod report {
+    use flowloop::eval::plot::{PALETTE, Panel, Series};
     use flowloop_continual::experiment::{ExperimentResult, StrategyResult};
-    use flowloop_continual::plot::{PALETTE, Panel, Series, render_panels};
     use flowloop_continual::sessions::SessionSet;
     use std::fmt::Write as _;
 
@@ -409,7 +407,7 @@ mod report {
         s
     }
 
-    pub fn plot(r: &ExperimentResult, stage_n: Option<usize>) -> image::RgbImage {
+    pub fn plot_panels(r: &ExperimentResult, stage_n: Option<usize>) -> [Panel; 2] {
         let names = ordered(r);
         let mut ns = r.config.samples.clone();
         ns.sort_unstable();
@@ -472,6 +470,6 @@ mod report {
                 })
                 .collect(),
         };
-        render_panels(&[a, b], 560, 420)
+        [a, b]
     }
 }
