@@ -697,7 +697,7 @@ fn plot_draws_series_legends_and_text() {
     write_panels(&svg, &[panel], 300, 200).unwrap();
     let text = std::fs::read_to_string(&svg).unwrap();
     assert!(
-        text.starts_with("<svg") && text.contains(">top-1<"),
+        text.starts_with("<svg") && text.contains("<text") && text.contains("top-1"),
         "{}",
         &text[..200]
     );

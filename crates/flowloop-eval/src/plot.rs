@@ -15,7 +15,7 @@
 
 use super::{EvalError, Evaluation, MetricResult};
 use flowloop_geometry::Vec3;
-use plotters::coord::Shift;
+use plotters::coord::{CoordTranslate, Shift};
 use plotters::prelude::*;
 use std::path::Path;
 
@@ -279,9 +279,17 @@ fn top_view<DB: DrawingBackend>(area: &DrawingArea<DB, Shift>, eval: &Evaluation
                 .map_err(|e| e.to_string())?;
         }
     }
+    legend(&mut chart, SeriesLabelPosition::UpperLeft)
+}
+
+/// The legend of the series drawn with a label, in a light box at `position`.
+fn legend<'a, DB: DrawingBackend + 'a, CT: CoordTranslate>(
+    chart: &mut ChartContext<'a, DB, CT>,
+    position: SeriesLabelPosition,
+) -> DrawResult {
     chart
         .configure_series_labels()
-        .position(SeriesLabelPosition::UpperLeft)
+        .position(position)
         .label_font((FAMILY, 14))
         .background_style(WHITE.mix(0.85))
         .border_style(RGBColor(200, 200, 200))
@@ -384,14 +392,7 @@ fn error_panel<DB: DrawingBackend>(area: &DrawingArea<DB, Shift>, eval: &Evaluat
             .draw_series(std::iter::once(Circle::new(finite[0], 3, ERR.filled())))
             .map_err(|e| e.to_string())?;
     }
-    chart
-        .configure_series_labels()
-        .position(SeriesLabelPosition::UpperRight)
-        .label_font((FAMILY, 14))
-        .background_style(WHITE.mix(0.85))
-        .border_style(RGBColor(200, 200, 200))
-        .draw()
-        .map_err(|e| e.to_string())
+    legend(&mut chart, SeriesLabelPosition::UpperRight)
 }
 
 /// Writes the plot of `eval` (see the [module docs](self)), [`EVAL_PLOT_SIZE`] pixels, as SVG
@@ -507,14 +508,7 @@ fn draw_panel<DB: DrawingBackend>(area: &DrawingArea<DB, Shift>, p: &Panel) -> D
                 .map_err(|e| e.to_string())?;
         }
     }
-    chart
-        .configure_series_labels()
-        .position(SeriesLabelPosition::UpperLeft)
-        .label_font((FAMILY, 14))
-        .background_style(WHITE.mix(0.85))
-        .border_style(RGBColor(200, 200, 200))
-        .draw()
-        .map_err(|e| e.to_string())
+    legend(&mut chart, SeriesLabelPosition::UpperLeft)
 }
 
 /// The panels side by side, each `panel_w x panel_h` pixels, as an RGB image.

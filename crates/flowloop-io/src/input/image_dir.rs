@@ -8,10 +8,11 @@
 //!   [`ImageFolder::DEFAULT_MAX_DT`] seconds when the images carry timestamps, otherwise by order
 //!   (the counts must then be equal).
 
-use super::{Frame, FrameSource, InputError, Result, image_size, list_images, load_image};
+use super::files::ImageFiles;
+use super::{Frame, FrameSource, InputError, Result, image_size, list_images};
 use crate::formats::{FormatError, data_lines, parse_floats, read_tum};
 use flowloop_geometry::{Distortion, PinholeIntrinsics, Se3};
-use std::path::{Path, PathBuf};
+use std::path::Path;
 
 /// Reads a calibration file `fx fy cx cy [k1 k2 p1 p2 [k3]]` for images of `width x height`.
 ///
@@ -52,11 +53,7 @@ pub fn read_calibration_file(path: &Path, width: u32, height: u32) -> Result<Pin
 /// A folder of images read frame by frame.
 #[derive(Debug)]
 pub struct ImageFolder {
-    images: Vec<PathBuf>,
-    stamps: Vec<f64>,
-    poses: Option<Vec<Option<Se3>>>,
-    intrinsics: PinholeIntrinsics,
-    next: usize,
+    files: ImageFiles<Option<Vec<Option<Se3>>>>,
 }
 
 impl ImageFolder {
@@ -116,22 +113,18 @@ impl ImageFolder {
             }
         };
         Ok(Self {
-            images,
-            stamps,
-            poses,
-            intrinsics,
-            next: 0,
+            files: ImageFiles::new(images, stamps, poses, intrinsics),
         })
     }
 
     /// Number of frames.
     pub fn len(&self) -> usize {
-        self.images.len()
+        self.files.len()
     }
 
     /// True if the folder has no frames (never, once opened).
     pub fn is_empty(&self) -> bool {
-        self.images.is_empty()
+        self.files.images.is_empty()
     }
 }
 
@@ -156,30 +149,19 @@ impl Iterator for ImageFolder {
     type Item = Result<Frame>;
 
     fn next(&mut self) -> Option<Self::Item> {
-        let i = self.next;
-        let path = self.images.get(i)?;
-        self.next += 1;
-        let size = (self.intrinsics.width, self.intrinsics.height);
-        Some(load_image(path, size).map(|image| Frame {
-            index: i,
-            timestamp: self.stamps[i],
-            image,
-            intrinsics: self.intrinsics,
-            world_from_cam: self.poses.as_ref().and_then(|p| p[i]),
-        }))
+        self.files.next()
     }
 
     fn size_hint(&self) -> (usize, Option<usize>) {
-        let n = self.images.len() - self.next;
-        (n, Some(n))
+        self.files.size_hint()
     }
 }
 
 impl FrameSource for ImageFolder {
     fn intrinsics(&self) -> PinholeIntrinsics {
-        self.intrinsics
+        self.files.intrinsics
     }
     fn len_hint(&self) -> Option<usize> {
-        Some(self.images.len())
+        Some(self.files.len())
     }
 }

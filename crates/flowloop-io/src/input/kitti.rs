@@ -8,7 +8,8 @@
 //! `world_from_cam_i = world_from_cam0 · cam0_from_cam_i`, where `cam_i_from_cam0` is the pure
 //! translation `K_i⁻¹ P_i[:, 3]` of the rectified projection `P_i = K_i [I | t_i]`.
 
-use super::{Frame, FrameSource, InputError, Result, image_size, list_images, load_image};
+use super::files::ImageFiles;
+use super::{Frame, FrameSource, InputError, Result, image_size, list_images};
 use crate::formats::{FormatError, data_lines, parse_floats, read_kitti_poses};
 use flowloop_geometry::{Mat3, PinholeIntrinsics, Se3, Vec3};
 use std::path::{Path, PathBuf};
@@ -88,12 +89,8 @@ impl KittiCalibration {
 /// A KITTI odometry sequence read frame by frame from one camera.
 #[derive(Debug)]
 pub struct KittiSequence {
-    images: Vec<PathBuf>,
-    times: Vec<f64>,
-    poses: Option<Vec<Se3>>,
-    intrinsics: PinholeIntrinsics,
+    files: ImageFiles<Option<Vec<Se3>>>,
     calibration: KittiCalibration,
-    next: usize,
 }
 
 impl KittiSequence {
@@ -158,12 +155,8 @@ impl KittiSequence {
             None => None,
         };
         Ok(Self {
-            images,
-            times,
-            poses,
-            intrinsics,
+            files: ImageFiles::new(images, times, poses, intrinsics),
             calibration,
-            next: 0,
         })
     }
 
@@ -189,22 +182,22 @@ impl KittiSequence {
 
     /// Ground-truth `world_from_cam` of every frame, when available.
     pub fn ground_truth(&self) -> Option<&[Se3]> {
-        self.poses.as_deref().map(|p| &p[..self.images.len()])
+        self.files.truth.as_deref().map(|p| &p[..self.files.len()])
     }
 
     /// Timestamps of every frame.
     pub fn timestamps(&self) -> &[f64] {
-        &self.times[..self.images.len()]
+        &self.files.stamps[..self.files.len()]
     }
 
     /// Number of frames.
     pub fn len(&self) -> usize {
-        self.images.len()
+        self.files.len()
     }
 
     /// True if the sequence has no frames (never, once opened).
     pub fn is_empty(&self) -> bool {
-        self.images.is_empty()
+        self.files.images.is_empty()
     }
 }
 
@@ -212,30 +205,19 @@ impl Iterator for KittiSequence {
     type Item = Result<Frame>;
 
     fn next(&mut self) -> Option<Self::Item> {
-        let i = self.next;
-        let path = self.images.get(i)?;
-        self.next += 1;
-        let size = (self.intrinsics.width, self.intrinsics.height);
-        Some(load_image(path, size).map(|image| Frame {
-            index: i,
-            timestamp: self.times[i],
-            image,
-            intrinsics: self.intrinsics,
-            world_from_cam: self.poses.as_ref().map(|p| p[i]),
-        }))
+        self.files.next()
     }
 
     fn size_hint(&self) -> (usize, Option<usize>) {
-        let n = self.images.len() - self.next;
-        (n, Some(n))
+        self.files.size_hint()
     }
 }
 
 impl FrameSource for KittiSequence {
     fn intrinsics(&self) -> PinholeIntrinsics {
-        self.intrinsics
+        self.files.intrinsics
     }
     fn len_hint(&self) -> Option<usize> {
-        Some(self.images.len())
+        Some(self.files.len())
     }
 }

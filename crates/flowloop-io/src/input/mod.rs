@@ -5,6 +5,7 @@
 //! `next()`: a sequence is never loaded whole. Text files (calibration, timestamps, poses) are
 //! parsed up front, so a malformed line is reported before the first frame.
 
+mod files;
 mod frame;
 mod image_dir;
 mod kitti;

@@ -11,22 +11,23 @@
 //! ([`TartanAirSequence::DEFAULT_FRAME_RATE`], changeable with
 //! [`TartanAirSequence::with_frame_rate`]).
 
+use super::files::ImageFiles;
 use super::{
-    Frame, FrameSource, InputError, Result, image_size, list_images, load_image,
-    read_calibration_file,
+    Frame, FrameSource, InputError, Result, image_size, list_images, read_calibration_file,
 };
 use crate::formats::read_tartanair_poses;
 use flowloop_geometry::{PinholeIntrinsics, Se3};
-use std::path::{Path, PathBuf};
+use std::path::Path;
+
+/// Stamps `i / hz` of `n` frames.
+fn nominal_stamps(n: usize, hz: f64) -> Vec<f64> {
+    (0..n).map(|i| i as f64 / hz).collect()
+}
 
 /// A TartanAir (or TartanAir-layout) sequence read frame by frame.
 #[derive(Debug)]
 pub struct TartanAirSequence {
-    images: Vec<PathBuf>,
-    poses: Option<Vec<Se3>>,
-    intrinsics: PinholeIntrinsics,
-    frame_rate: f64,
-    next: usize,
+    files: ImageFiles<Option<Vec<Se3>>>,
 }
 
 impl TartanAirSequence {
@@ -93,34 +94,31 @@ impl TartanAirSequence {
             }
             None => None,
         };
+        let stamps = nominal_stamps(images.len(), Self::DEFAULT_FRAME_RATE);
         Ok(Self {
-            images,
-            poses,
-            intrinsics,
-            frame_rate: Self::DEFAULT_FRAME_RATE,
-            next: 0,
+            files: ImageFiles::new(images, stamps, poses, intrinsics),
         })
     }
 
     /// Sets the nominal frame rate used for timestamps.
     pub fn with_frame_rate(mut self, hz: f64) -> Self {
-        self.frame_rate = hz;
+        self.files.stamps = nominal_stamps(self.files.len(), hz);
         self
     }
 
     /// Ground-truth `world_from_cam` (camera axes) of every frame, when available.
     pub fn ground_truth(&self) -> Option<&[Se3]> {
-        self.poses.as_deref()
+        self.files.truth.as_deref()
     }
 
     /// Number of frames.
     pub fn len(&self) -> usize {
-        self.images.len()
+        self.files.len()
     }
 
     /// True if the sequence has no frames (never, once opened).
     pub fn is_empty(&self) -> bool {
-        self.images.is_empty()
+        self.files.images.is_empty()
     }
 }
 
@@ -128,30 +126,19 @@ impl Iterator for TartanAirSequence {
     type Item = Result<Frame>;
 
     fn next(&mut self) -> Option<Self::Item> {
-        let i = self.next;
-        let path = self.images.get(i)?;
-        self.next += 1;
-        let size = (self.intrinsics.width, self.intrinsics.height);
-        Some(load_image(path, size).map(|image| Frame {
-            index: i,
-            timestamp: i as f64 / self.frame_rate,
-            image,
-            intrinsics: self.intrinsics,
-            world_from_cam: self.poses.as_ref().map(|p| p[i]),
-        }))
+        self.files.next()
     }
 
     fn size_hint(&self) -> (usize, Option<usize>) {
-        let n = self.images.len() - self.next;
-        (n, Some(n))
+        self.files.size_hint()
     }
 }
 
 impl FrameSource for TartanAirSequence {
     fn intrinsics(&self) -> PinholeIntrinsics {
-        self.intrinsics
+        self.files.intrinsics
     }
     fn len_hint(&self) -> Option<usize> {
-        Some(self.images.len())
+        Some(self.files.len())
     }
 }

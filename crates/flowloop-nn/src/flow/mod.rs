@@ -46,7 +46,7 @@ pub use config::{
 };
 pub use loss::{SEQUENCE_GAMMA, end_point_error, normalised_sequence_loss, sequence_loss};
 pub use model::{EncodedImage, FlowNet, FlowOutput};
-pub use params::ParamStore;
+pub use params::{ParamStore, seeded_var_builder};
 pub(crate) use params::{first_unused, strict_var_builder};
 
 use std::path::PathBuf;

@@ -63,13 +63,16 @@ impl Module for LayerNorm {
 
 /// A linear layer `y = x W^T + b` over the last dimension.
 #[derive(Clone, Debug)]
-pub(crate) struct Linear {
+pub struct Linear {
     inner: candle_nn::Linear,
 }
 
 impl Linear {
     /// With transformer initialisation (normal 0.02, zero bias).
-    pub(crate) fn new(vb: VarBuilder, d_in: usize, d_out: usize, bias: bool) -> Result<Self> {
+    ///
+    /// # Errors
+    /// If `vb` holds a parameter of another shape under `weight` or `bias`.
+    pub fn new(vb: VarBuilder, d_in: usize, d_out: usize, bias: bool) -> Result<Self> {
         Self::with_init(vb, d_in, d_out, bias, INIT_TRANSFORMER)
     }
 
@@ -124,7 +127,7 @@ impl Module for Linear {
 
 /// A 2-D convolution with a `kh x kw` kernel, zero padding `(kh/2, kw/2)` unless given.
 #[derive(Clone, Debug)]
-pub(crate) struct Conv {
+pub struct Conv {
     weight: Tensor,
     bias: Option<Tensor>,
     stride: usize,
@@ -166,8 +169,12 @@ impl Conv {
         })
     }
 
-    /// Every option.
-    pub(crate) fn full(
+    /// Every option: a `k.0 x k.1` kernel, `stride`, zero padding `pad` (rows, columns), an
+    /// optional bias; PyTorch's default initialisation (uniform in `±1/sqrt(fan_in)`).
+    ///
+    /// # Errors
+    /// If `vb` holds a parameter of another shape under `weight` or `bias`.
+    pub fn full(
         vb: VarBuilder,
         c_in: usize,
         c_out: usize,

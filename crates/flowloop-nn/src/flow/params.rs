@@ -8,7 +8,7 @@
 
 use candle_core::{DType, Device, Shape, Tensor, Var};
 use candle_nn::var_builder::SimpleBackend;
-use candle_nn::{Init, VarBuilder};
+use candle_nn::{Init, VarBuilder, VarMap};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, StandardNormal};
@@ -80,6 +80,55 @@ impl std::fmt::Debug for ParamStore {
     }
 }
 
+/// A name-to-variable table: [`ParamStore`]'s sorted map or a candle [`VarMap`]'s hash map.
+trait VarTable {
+    fn find(&self, name: &str) -> Option<&Var>;
+    fn put(&mut self, name: String, var: Var);
+}
+
+impl VarTable for BTreeMap<String, Var> {
+    fn find(&self, name: &str) -> Option<&Var> {
+        self.get(name)
+    }
+    fn put(&mut self, name: String, var: Var) {
+        self.insert(name, var);
+    }
+}
+
+impl VarTable for HashMap<String, Var> {
+    fn find(&self, name: &str) -> Option<&Var> {
+        self.get(name)
+    }
+    fn put(&mut self, name: String, var: Var) {
+        self.insert(name, var);
+    }
+}
+
+/// The parameter `name` of `table`, created with the seeded values of `(seed, name)` when it is
+/// missing; an existing one must have shape `s`.
+fn get_or_create(
+    table: &mut impl VarTable,
+    seed: u64,
+    (s, name, h): (Shape, &str, Init),
+    dtype: DType,
+    dev: &Device,
+) -> candle_core::Result<Tensor> {
+    if let Some(v) = table.find(name) {
+        if v.shape() != &s {
+            candle_core::bail!(
+                "parameter `{name}` requested with shape {s:?}, but it exists with {:?}",
+                v.shape()
+            );
+        }
+        return Ok(v.as_tensor().clone());
+    }
+    let t = Tensor::from_vec(init_values(seed, name, &s, h), s, dev)?.to_dtype(dtype)?;
+    let var = Var::from_tensor(&t)?;
+    let out = var.as_tensor().clone();
+    table.put(name.to_string(), var);
+    Ok(out)
+}
+
 struct SeededBackend {
     store: ParamStore,
 }
@@ -94,21 +143,7 @@ impl SimpleBackend for SeededBackend {
         dev: &Device,
     ) -> candle_core::Result<Tensor> {
         let mut vars = lock(&self.store.vars);
-        if let Some(v) = vars.get(name) {
-            if v.shape() != &s {
-                candle_core::bail!(
-                    "parameter `{name}` requested with shape {s:?}, but it exists with {:?}",
-                    v.shape()
-                );
-            }
-            return Ok(v.as_tensor().clone());
-        }
-        let vals = init_values(self.store.seed, name, &s, h);
-        let t = Tensor::from_vec(vals, s, dev)?.to_dtype(dtype)?;
-        let var = Var::from_tensor(&t)?;
-        let out = var.as_tensor().clone();
-        vars.insert(name.to_string(), var);
-        Ok(out)
+        get_or_create(&mut *vars, self.store.seed, (s, name, h), dtype, dev)
     }
 
     fn get_unchecked(
@@ -201,6 +236,57 @@ impl ParamStore {
         }
         Ok(())
     }
+}
+
+/// A `VarBuilder` backend that creates missing parameters in a candle [`VarMap`] with the same
+/// seeded values as [`ParamStore`] (for the networks trained with candle's optimisers over a
+/// `VarMap`, the place recognizers).
+struct SeededVarMap {
+    map: VarMap,
+    seed: u64,
+}
+
+impl SimpleBackend for SeededVarMap {
+    fn get(
+        &self,
+        s: Shape,
+        name: &str,
+        h: Init,
+        dtype: DType,
+        dev: &Device,
+    ) -> candle_core::Result<Tensor> {
+        let mut data = lock(self.map.data());
+        get_or_create(&mut *data, self.seed, (s, name, h), dtype, dev)
+    }
+
+    fn get_unchecked(
+        &self,
+        name: &str,
+        _dtype: DType,
+        _dev: &Device,
+    ) -> candle_core::Result<Tensor> {
+        match lock(self.map.data()).get(name) {
+            Some(v) => Ok(v.as_tensor().clone()),
+            None => candle_core::bail!("parameter `{name}` does not exist"),
+        }
+    }
+
+    fn contains_tensor(&self, name: &str) -> bool {
+        lock(self.map.data()).contains_key(name)
+    }
+}
+
+/// A builder that creates missing parameters in `map` (on the CPU) with values determined by
+/// `seed` and the parameter's name, as [`ParamStore`] does.
+pub fn seeded_var_builder(map: &VarMap, seed: u64) -> VarBuilder<'static> {
+    VarBuilder::from_backend(
+        Box::new(SeededVarMap {
+            map: map.clone(),
+            seed,
+        }),
+        DType::F32,
+        Device::Cpu,
+    )
 }
 
 /// A `VarBuilder` backend over loaded tensors that reports missing and mis-shaped tensors by

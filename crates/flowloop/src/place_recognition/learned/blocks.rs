@@ -7,79 +7,17 @@
 //! tracked (candle's fused kernels have no backward pass).
 
 use candle_core::{Module, Result, Tensor};
-use candle_nn::{Init, VarBuilder};
-
-/// Weight initialisation of linear layers (normal, std 0.02, as Twins and MixVPR).
-pub(crate) const INIT: Init = Init::Randn {
-    mean: 0.0,
-    stdev: 0.02,
-};
+use candle_nn::VarBuilder;
 
 /// Softmax over the last dimension, differentiable when gradients are tracked.
 pub(crate) fn softmax_last(x: &Tensor) -> Result<Tensor> {
     crate::flow::nn::softmax(x, x.rank().saturating_sub(1))
 }
 
-/// `y = x W^T + b` over the last dimension.
-#[derive(Clone, Debug)]
-pub(crate) struct Linear {
-    inner: candle_nn::Linear,
-}
-
-impl Linear {
-    pub(crate) fn new(vb: VarBuilder, d_in: usize, d_out: usize) -> Result<Self> {
-        let w = vb.get_with_hints((d_out, d_in), "weight", INIT)?;
-        let b = vb.get_with_hints(d_out, "bias", Init::Const(0.0))?;
-        Ok(Self {
-            inner: candle_nn::Linear::new(w, Some(b)),
-        })
-    }
-}
-
-impl Module for Linear {
-    fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        self.inner.forward(x)
-    }
-}
-
-/// A 2-D convolution (PyTorch default initialisation); callers keep map sizes multiples of the
-/// stride (candle 0.11's strided-convolution backward needs it).
-#[derive(Clone, Debug)]
-pub(crate) struct Conv {
-    weight: Tensor,
-    bias: Tensor,
-    stride: usize,
-    pad: usize,
-}
-
-impl Conv {
-    pub(crate) fn new(
-        vb: VarBuilder,
-        c_in: usize,
-        c_out: usize,
-        k: usize,
-        stride: usize,
-        pad: usize,
-    ) -> Result<Self> {
-        let bound = 1.0 / ((c_in * k * k) as f64).sqrt();
-        let init = Init::Uniform {
-            lo: -bound,
-            up: bound,
-        };
-        Ok(Self {
-            weight: vb.get_with_hints((c_out, c_in, k, k), "weight", init)?,
-            bias: vb.get_with_hints(c_out, "bias", init)?,
-            stride,
-            pad,
-        })
-    }
-}
-
-impl Module for Conv {
-    fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        x.conv2d(&self.weight, self.pad, self.stride, 1, 1)?
-            .broadcast_add(&self.bias.reshape((1, (), 1, 1))?)
-    }
+/// A `k x k` convolution with stride `k` and no padding (a patch embedding or a key
+/// sub-sampling), PyTorch's default initialisation.
+pub(crate) fn patchify(vb: VarBuilder, c_in: usize, c_out: usize, k: usize) -> Result<Conv> {
+    Conv::full(vb, c_in, c_out, (k, k), k, (0, 0), true)
 }
 
 /// Attention of a block: windows (LSA) or sub-sampled global keys (GSA).
@@ -126,18 +64,18 @@ impl Block {
         let a = vb.pp("attn");
         let attn = if local {
             Attn::Local {
-                qkv: Linear::new(a.pp("qkv"), dim, 3 * dim)?,
-                proj: Linear::new(a.pp("proj"), dim, dim)?,
+                qkv: Linear::new(a.pp("qkv"), dim, 3 * dim, true)?,
+                proj: Linear::new(a.pp("proj"), dim, dim, true)?,
                 window,
             }
         } else {
             Attn::Global {
-                q: Linear::new(a.pp("q"), dim, dim)?,
-                kv: Linear::new(a.pp("kv"), dim, 2 * dim)?,
-                proj: Linear::new(a.pp("proj"), dim, dim)?,
+                q: Linear::new(a.pp("q"), dim, dim, true)?,
+                kv: Linear::new(a.pp("kv"), dim, 2 * dim, true)?,
+                proj: Linear::new(a.pp("proj"), dim, dim, true)?,
                 reduce: if sr > 1 {
                     Some((
-                        Conv::new(a.pp("sr"), dim, dim, sr, sr, 0)?,
+                        patchify(a.pp("sr"), dim, dim, sr)?,
                         LayerNorm::new(a.pp("norm"), dim)?,
                     ))
                 } else {
@@ -150,8 +88,8 @@ impl Block {
             norm1: LayerNorm::new(vb.pp("norm1"), dim)?,
             attn,
             norm2: LayerNorm::new(vb.pp("norm2"), dim)?,
-            fc1: Linear::new(vb.pp("mlp.fc1"), dim, dim * mlp_ratio)?,
-            fc2: Linear::new(vb.pp("mlp.fc2"), dim * mlp_ratio, dim)?,
+            fc1: Linear::new(vb.pp("mlp.fc1"), dim, dim * mlp_ratio, true)?,
+            fc2: Linear::new(vb.pp("mlp.fc2"), dim * mlp_ratio, dim, true)?,
             heads,
         })
     }
@@ -222,4 +160,6 @@ impl Block {
 
 /// Separable linear resampling, shared with the flow backbone (area average when shrinking,
 /// bilinear with half-pixel centres when growing; differentiable).
-pub(crate) use crate::flow::nn::{LayerNorm, attention, from_tokens, resample2d, to_tokens};
+pub(crate) use crate::flow::nn::{
+    Conv, LayerNorm, Linear, attention, from_tokens, resample2d, to_tokens,
+};

@@ -19,14 +19,13 @@
 mod blocks;
 pub mod distill;
 mod nets;
-mod params;
 pub mod session;
 pub mod train;
 
+pub use crate::flow::seeded_var_builder;
 pub use nets::{
     Arch, NetOutput, VprNet, VprNetConfig, images_to_tensor, l2_normalize_rows, standardize,
 };
-pub use params::seeded_var_builder;
 pub use train::{
     KdMode, MixedSource, PlaceBank, PlaceBatch, PlaceSource, StepLosses, StudentTrainer,
     TeacherSet, TrainParams,

@@ -22,7 +22,7 @@
 //! The maps distilled (the layer set `χ` of eq. 5) are the output of every down stage and the
 //! final map (APFormer's last up stage, DSFormer's resized map): [`NetOutput::features`].
 
-use super::blocks::{Block, Conv, LayerNorm, Linear, from_tokens, resample2d, to_tokens};
+use super::blocks::{Block, Conv, LayerNorm, Linear, from_tokens, patchify, resample2d, to_tokens};
 use candle_core::{D, DType, Device, Module, Result, Tensor};
 use candle_nn::VarBuilder;
 use serde::{Deserialize, Serialize};
@@ -247,7 +247,7 @@ impl Stage {
             })
             .collect::<Result<Vec<_>>>()?;
         Ok(Self {
-            embed: Conv::new(vb.pp("embed"), c_in, dim, k, k, 0)?,
+            embed: patchify(vb.pp("embed"), c_in, dim, k)?,
             norm: LayerNorm::new(vb.pp("norm"), dim)?,
             blocks,
         })
@@ -292,15 +292,15 @@ impl Head {
                 let v = vb.pp(format!("mix.{k}"));
                 Ok(Mixer {
                     norm: LayerNorm::new(v.pp("norm"), n)?,
-                    fc1: Linear::new(v.pp("fc1"), n, n)?,
-                    fc2: Linear::new(v.pp("fc2"), n, n)?,
+                    fc1: Linear::new(v.pp("fc1"), n, n, true)?,
+                    fc2: Linear::new(v.pp("fc2"), n, n, true)?,
                 })
             })
             .collect::<Result<Vec<_>>>()?;
         Ok(Self {
             mix,
-            channel_proj: Linear::new(vb.pp("channel_proj"), c, cfg.out_channels)?,
-            row_proj: Linear::new(vb.pp("row_proj"), n, cfg.out_rows)?,
+            channel_proj: Linear::new(vb.pp("channel_proj"), c, cfg.out_channels, true)?,
+            row_proj: Linear::new(vb.pp("row_proj"), n, cfg.out_rows, true)?,
         })
     }
 
@@ -371,8 +371,8 @@ impl VprNet {
             Arch::ApFormer => {
                 let dl = cfg.dims[n - 1];
                 let bn = (
-                    Linear::new(vb.pp("bottleneck.fc1"), dl, dl * cfg.mlp_ratio)?,
-                    Linear::new(vb.pp("bottleneck.fc2"), dl * cfg.mlp_ratio, dl)?,
+                    Linear::new(vb.pp("bottleneck.fc1"), dl, dl * cfg.mlp_ratio, true)?,
+                    Linear::new(vb.pp("bottleneck.fc2"), dl * cfg.mlp_ratio, dl, true)?,
                 );
                 let mut ups = Vec::new();
                 // Up stage k goes from level n-1-k to level n-2-k.
@@ -384,6 +384,7 @@ impl VprNet {
                             v.pp("fuse"),
                             cfg.dims[from] + cfg.dims[to],
                             cfg.dims[to],
+                            true,
                         )?,
                         block: Block::new(
                             v.pp("block"),
@@ -401,7 +402,7 @@ impl VprNet {
             Arch::DsFormer => (
                 None,
                 Vec::new(),
-                Some(Linear::new(vb.pp("resize"), cfg.dims[n - 1], d0)?),
+                Some(Linear::new(vb.pp("resize"), cfg.dims[n - 1], d0, true)?),
             ),
         };
         let (h0, w0) = cfg.stage_size(0);

@@ -19,7 +19,7 @@ use super::distill::{
     normalize_positions, shared_knowledge, symmetric_kl, teacher_mutual_loss,
 };
 use super::nets::{NetOutput, VprNet, VprNetConfig};
-use super::params::seeded_var_builder;
+use crate::flow::seeded_var_builder;
 use crate::input::FrameImage;
 use crate::place_recognition::PlaceError;
 use candle_core::{DType, Device, Module, Tensor, Var};
