@@ -1181,6 +1181,7 @@ fn cli_eval_prints_evo_numbers_as_json_and_writes_a_plot() {
     let dir = shared_data(EVO_DIR);
     let tmp = tempdir();
     let plot = tmp.path().join("rpe.png");
+    let svg = tmp.path().join("drift.svg");
     let out = std::process::Command::new(env!("CARGO_BIN_EXE_flowloop"))
         .args(["eval", "--gt"])
         .arg(dir.join("KITTI_00_gt.txt"))
@@ -1217,7 +1218,8 @@ fn cli_eval_prints_evo_numbers_as_json_and_writes_a_plot() {
         .arg(dir.join("KITTI_00_gt.txt"))
         .arg("--est")
         .arg(dir.join("KITTI_00_ORB.txt"))
-        .args(["--format", "kitti", "--metric", "kitti", "--json"])
+        .args(["--format", "kitti", "--metric", "kitti", "--json", "--plot"])
+        .arg(&svg)
         .output()
         .unwrap();
     assert!(
@@ -1228,6 +1230,13 @@ fn cli_eval_prints_evo_numbers_as_json_and_writes_a_plot() {
     let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
     assert!((v["t_rel_percent"].as_f64().unwrap() - 0.70).abs() < 0.005);
     assert!((v["r_rel_deg_per_100m"].as_f64().unwrap() - 0.25).abs() < 0.005);
+    // A `.svg` path gives an SVG plot (its text laid out with the embedded font's metrics).
+    let text = std::fs::read_to_string(&svg).unwrap();
+    assert!(
+        text.starts_with("<svg") && text.contains("error (%)"),
+        "{}",
+        &text[..200]
+    );
 
     // Bad input: the error names the file and line, and the exit status is non-zero.
     let bad = tmp.path().join("bad.txt");

@@ -11,7 +11,7 @@
 //!
 //! PNG text is rendered with the DejaVu Sans subset embedded in this crate (`fonts/`: ASCII and a
 //! few symbols such as `°`, `±`, `σ`), so no system font is needed; SVG text names the
-//! `sans-serif` family and is drawn by the viewer.
+//! `sans-serif` family and is drawn by the viewer (laid out with the same font's metrics).
 
 use super::{EvalError, Evaluation, MetricResult};
 use flowloop_geometry::Vec3;
@@ -139,6 +139,8 @@ fn color(c: [u8; 3]) -> RGBColor {
 
 /// Draws `draw` on a `w x h` canvas and writes it to `path` (`.svg`: SVG, otherwise PNG).
 fn write_with(path: &Path, (w, h): (u32, u32), drawing: &impl Drawing) -> Result<(), PlotError> {
+    // The SVG backend, too, measures text with the registered font to lay out the axes.
+    register_font();
     let err = |message: String| PlotError {
         path: path.to_path_buf(),
         message,
@@ -179,7 +181,9 @@ fn render_with((w, h): (u32, u32), drawing: &impl Drawing) -> Result<image::RgbI
 /// A compact number: 3 significant digits, scientific outside `[1e-3, 1e5)`.
 fn number(v: f64) -> String {
     let a = v.abs();
-    if a != 0.0 && !(1e-3..1e5).contains(&a) {
+    if a == 0.0 {
+        "0".into()
+    } else if !(1e-3..1e5).contains(&a) {
         format!("{v:.2e}")
     } else if a >= 100.0 {
         format!("{v:.0}")
@@ -558,6 +562,7 @@ mod tests {
         assert_eq!(number(1.23456), "1.23");
         assert_eq!(number(123456.0), "1.23e5");
         assert_eq!(number(250.0), "250");
+        assert_eq!(number(0.0), "0");
     }
 
     #[test]
