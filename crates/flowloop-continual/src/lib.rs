@@ -32,6 +32,7 @@ pub mod experiment;
 pub mod grid;
 pub mod memory;
 pub mod mlp;
+pub mod report;
 pub mod sampling;
 pub mod sessions;
 pub mod synth_data;

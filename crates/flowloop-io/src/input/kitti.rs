@@ -106,6 +106,24 @@ impl KittiSequence {
     /// Opens a sequence folder (`calib.txt`, `times.txt`, `image_<camera>/`). Ground truth is read
     /// from `poses.txt` in the folder or from `../../poses/<folder name>.txt`, when either exists.
     ///
+    /// ```
+    /// use flowloop_io::input::{FrameSource, KittiSequence};
+    /// # let data = std::env::var_os("FLOWLOOP_SHARED_DATA").map_or_else(
+    /// #     || std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../../shared/data"),
+    /// #     std::path::PathBuf::from,
+    /// # );
+    ///
+    /// let mut seq = KittiSequence::open(&data.join("kitti/00-first100"), 0)?;
+    /// assert_eq!(seq.len(), 100);
+    /// let k = seq.intrinsics();
+    /// assert_eq!((k.width, k.height), (1241, 376));
+    /// // One image is decoded per `next()`; the ground truth comes with it.
+    /// let first = seq.next().expect("a first frame")?;
+    /// assert_eq!(first.index, 0);
+    /// assert!(first.world_from_cam.is_some());
+    /// # Ok::<(), flowloop_io::input::InputError>(())
+    /// ```
+    ///
     /// # Errors
     /// Missing folders or files, malformed calibration, time or pose lines (with file and line),
     /// and timestamp or pose files with fewer lines than there are images.

@@ -275,6 +275,19 @@ impl SlamResult {
 }
 
 /// Builds a [`Slam`] from a configuration and optional stage backends.
+///
+/// ```
+/// use flowloop::pipeline::SlamBuilder;
+///
+/// // A TOML configuration (the keys of `SlamConfig`): the raw-thumbnail loop closer and a fixed
+/// // RANSAC seed for the classical odometry.
+/// let slam = SlamBuilder::from_toml("loop_closure = \"raw\"\n[geometric]\nseed = 3\n")?.build()?;
+/// assert_eq!(slam.odometry_name(), "geometric");
+/// assert!(slam.has_loop_closer());
+/// // An unknown key is an error, not a silently ignored setting.
+/// assert!(SlamBuilder::from_toml("loop_closing = \"raw\"").is_err());
+/// # Ok::<(), flowloop::pipeline::PipelineError>(())
+/// ```
 pub struct SlamBuilder {
     config: SlamConfig,
     odometry: Option<Box<dyn Odometry>>,
@@ -508,6 +521,23 @@ impl Slam {
     }
 
     /// Processes one frame.
+    ///
+    /// ```
+    /// use flowloop::input::KittiSequence;
+    /// use flowloop::pipeline::{SlamBuilder, SlamConfig};
+    /// # let data = std::env::var_os("FLOWLOOP_SHARED_DATA").map_or_else(
+    /// #     || std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../../shared/data"),
+    /// #     std::path::PathBuf::from,
+    /// # );
+    ///
+    /// let mut slam = SlamBuilder::new(SlamConfig::default()).build()?;
+    /// for frame in KittiSequence::open(&data.join("kitti/00-first100"), 0)?.take(3) {
+    ///     let out = slam.process(&frame?)?;
+    ///     println!("frame {}: world_from_cam t = {:?}", out.index, out.world_from_cam.translation);
+    /// }
+    /// assert_eq!(slam.trajectory().len(), 3);
+    /// # Ok::<(), Box<dyn std::error::Error>>(())
+    /// ```
     ///
     /// A frame is applied completely or not at all: on error the trajectory, keyframes, graph
     /// edges, loop closures and keyframe-policy state are those before the call, no observer was
