@@ -35,7 +35,9 @@ impl Umeyama {
 }
 
 /// Umeyama's least-squares similarity (or rigid, `with_scale = false`) transform taking the
-/// points `x` onto `y` (see the [module docs](self)).
+/// points `x` onto `y`: minimises `Σ ‖y_i − (c R x_i + t)‖²` with `R = U S Vᵀ` from the SVD of the
+/// cross-covariance (`S` flips the smallest axis when `U Vᵀ` would be a reflection),
+/// `c = tr(D S) / σ_x²`, `t = ȳ − c R x̄`.
 ///
 /// # Errors
 /// [`UmeyamaError`] if the point sets differ in length, are empty, or their covariance has rank
