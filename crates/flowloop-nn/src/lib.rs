@@ -4,6 +4,8 @@
 //!   FlowFormer-style latent cost, iterative decoder), its losses and gradient checks.
 //! - [`heads`]: the triple head on that backbone (TartanVO-style pose, flow, MixVPR place
 //!   descriptor), batched inference ([`heads::Estimator`]) and the trainer.
+//! - [`vpr`]: paper B's place recognizers (APFormer teachers, DSFormer student) on the same
+//!   layers, and the ASHT-KD distillation losses.
 //!
 //! The training *data* (synthetic pairs and places) live in `flowloop-train`; the learned odometry
 //! and place recognizer that use these networks live in `flowloop` (feature `learned`).
@@ -13,3 +15,4 @@
 
 pub mod flow;
 pub mod heads;
+pub mod vpr;

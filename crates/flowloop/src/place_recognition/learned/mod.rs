@@ -1,10 +1,10 @@
 //! The distilled place recognizer of paper B (ASHT-KD) on candle: APFormer teachers, the
 //! DSFormer student, the distillation losses and their training.
 //!
-//! - [`nets`](VprNet): the two architectures and their configuration presets
-//!   ([`VprNetConfig::teacher`], [`VprNetConfig::student`]);
-//! - [`distill`]: HWGQ, shared knowledge, best-teacher choice, attention transfer, soft/hard
-//!   KD, mutual learning and matching losses;
+//! - [`VprNet`] (from `flowloop-nn`'s `vpr`): the two architectures and their configuration
+//!   presets ([`VprNetConfig::teacher`], [`VprNetConfig::student`]);
+//! - [`distill`] (from `flowloop-nn`): HWGQ, shared knowledge, best-teacher choice, attention
+//!   transfer, soft/hard KD, mutual learning and matching losses;
 //! - [`train`]: [`PlaceSource`] batches, [`TeacherSet`], [`StudentTrainer`];
 //! - [`LearnedDescriber`]: a trained network as a [`Describer`](super::Describer) for the
 //!   database, `flowloop vpr-eval` and the loop closer.
@@ -16,14 +16,12 @@
 //! JSON) and `prefixes` (comma-separated network prefixes in the file). See [`save_weights`] and
 //! [`load_networks`].
 
-mod blocks;
-pub mod distill;
-mod nets;
 pub mod session;
 pub mod train;
 
 pub use crate::flow::seeded_var_builder;
-pub use nets::{
+pub use flowloop_nn::vpr::distill;
+pub use flowloop_nn::vpr::{
     Arch, NetOutput, VprNet, VprNetConfig, images_to_tensor, l2_normalize_rows, standardize,
 };
 pub use train::{

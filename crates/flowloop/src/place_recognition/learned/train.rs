@@ -18,7 +18,7 @@ use super::distill::{
     attention_map, best_teacher, hardest_positive, hwgq, hwgq_step, info_nce, kd_loss,
     normalize_positions, shared_knowledge, symmetric_kl, teacher_mutual_loss,
 };
-use super::nets::{NetOutput, VprNet, VprNetConfig};
+use super::{NetOutput, VprNet, VprNetConfig};
 use crate::flow::seeded_var_builder;
 use crate::input::FrameImage;
 use crate::place_recognition::PlaceError;
@@ -633,8 +633,8 @@ impl StudentTrainer {
             .zip(&self.adapters)
             .map(|(f, a)| {
                 let (b, _, h, w) = f.dims4()?;
-                let t = a.forward(&super::blocks::to_tokens(f)?)?;
-                super::blocks::from_tokens(&t, h, w).map(|m| m.reshape((b, (), h, w)))?
+                let t = a.forward(&crate::flow::nn::to_tokens(f)?)?;
+                crate::flow::nn::from_tokens(&t, h, w).map(|m| m.reshape((b, (), h, w)))?
             })
             .collect()
     }
