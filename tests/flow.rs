@@ -652,6 +652,9 @@ fn streaming_and_sequence_estimates_equal_the_pair_call() {
         assert_eq!(seq.len(), 2);
         for (i, (s, d)) in seq.iter().zip(&direct).enumerate() {
             let e = est.estimate_encoded(&enc[i], &enc[i + 1]).unwrap();
+            // The flow-only pass (no pose and place heads) gives the same flow.
+            let flow_only = est.flow_encoded(&enc[i], &enc[i + 1]).unwrap();
+            assert_eq!(flow_only.data, e.flow.data, "pair {i}");
             for got in [s, &e] {
                 assert!(
                     max_abs_diff(&got.flow.data, &d.flow.data) < 1e-4,
@@ -670,8 +673,9 @@ fn streaming_and_sequence_estimates_equal_the_pair_call() {
     }
     assert!(est.estimate_sequence(&input[..1], 2).unwrap().is_empty());
     let other = image::RgbImage::new(W + 8, H);
-    let err = est.estimate_encoded(&enc[0], &est.encode(&other, &camera_of(W + 8, H)).unwrap());
-    assert!(err.is_err());
+    let other = est.encode(&other, &camera_of(W + 8, H)).unwrap();
+    assert!(est.estimate_encoded(&enc[0], &other).is_err());
+    assert!(est.flow_encoded(&enc[0], &other).is_err());
 }
 
 #[test]

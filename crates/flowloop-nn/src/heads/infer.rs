@@ -220,12 +220,7 @@ impl Estimator {
         frame0: &EncodedFrame,
         frame1: &EncodedFrame,
     ) -> Result<PairEstimate, FlowError> {
-        if frame0.size != frame1.size || frame0.net_size != frame1.net_size {
-            return Err(FlowError::Input(format!(
-                "encoded frames of different sizes: {:?} and {:?}",
-                frame0.size, frame1.size
-            )));
-        }
+        check_same_size(frame0, frame1)?;
         let (w, h) = frame0.size;
         let (nw, nh) = frame0.net_size;
         let cam = if (nw, nh) != (w, h) {
@@ -242,6 +237,31 @@ impl Estimator {
         let mut v = self.estimates(&out, frame0.size, frame0.net_size)?;
         v.pop()
             .ok_or_else(|| FlowError::Input("empty batch result".into()))
+    }
+
+    /// The flow alone (frame 0 to frame 1, at frame 0's size) of a pair of encoded frames: the
+    /// backbone without the pose and place heads, for callers that only need the flow (the
+    /// learned odometry's LK seeds).
+    ///
+    /// # Errors
+    /// [`FlowError::Input`] for frames of different sizes; tensor errors.
+    pub fn flow_encoded(
+        &self,
+        frame0: &EncodedFrame,
+        frame1: &EncodedFrame,
+    ) -> Result<FlowField, FlowError> {
+        self.install(|| {
+            check_same_size(frame0, frame1)?;
+            let flow = self.net.flow_net().flow_from_encoded(
+                &frame0.encoded,
+                &frame1.encoded,
+                self.iters,
+                false,
+            )?;
+            self.flow_fields(&flow, frame0.size, frame0.net_size)?
+                .pop()
+                .ok_or_else(|| FlowError::Input("empty batch result".into()))
+        })
     }
 
     /// Estimates for every consecutive pair `(i, i + 1)` of `frames` (one size), with up to
@@ -448,11 +468,34 @@ impl Estimator {
     fn estimates(
         &self,
         out: &super::PairOutput,
+        size: (u32, u32),
+        net_size: (u32, u32),
+    ) -> Result<Vec<PairEstimate>, FlowError> {
+        let flows = self.flow_fields(&out.flow, size, net_size)?;
+        let pose = out.pose.to_vec2::<f32>()?;
+        let desc = out.descriptor0.to_vec2::<f32>()?;
+        let std = self.net.config().heads.pose_std;
+        Ok(flows
+            .into_iter()
+            .zip(pose.iter().zip(desc))
+            .map(|(flow, (pose, descriptor0))| PairEstimate {
+                flow,
+                cam0_from_cam1: se3_from_prediction(pose, &std),
+                descriptor0,
+            })
+            .collect())
+    }
+
+    /// The final flow of every pair of a batch at the frames' size `(w, h)`: resampled (and its
+    /// vectors scaled) from the network's input size `(nw, nh)`, or cropped from the padded input.
+    fn flow_fields(
+        &self,
+        flow: &crate::flow::FlowOutput,
         (w, h): (u32, u32),
         (nw, nh): (u32, u32),
-    ) -> Result<Vec<PairEstimate>, FlowError> {
+    ) -> Result<Vec<FlowField>, FlowError> {
         let resized = self.input_size.is_some() && (nw, nh) != (w, h);
-        let flow = out.flow.final_flow()?.to_dtype(candle_core::DType::F32)?;
+        let flow = flow.final_flow()?.to_dtype(candle_core::DType::F32)?;
         let flow = if resized {
             let f = crate::flow::nn::resample2d(&flow, h as usize, w as usize)?;
             let su = f64::from(w) / f64::from(nw);
@@ -463,11 +506,8 @@ impl Estimator {
                 .narrow(3, 0, w as usize)?
                 .contiguous()?
         };
-        let pose = out.pose.to_vec2::<f32>()?;
-        let desc = out.descriptor0.to_vec2::<f32>()?;
-        let std = self.net.config().heads.pose_std;
         let (wu, hu) = (w as usize, h as usize);
-        let b = pose.len();
+        let b = flow.dim(0)?;
         let mut res = Vec::with_capacity(b);
         for i in 0..b {
             let fi = flow.get(i)?.flatten_all()?.to_vec1::<f32>()?;
@@ -476,12 +516,19 @@ impl Estimator {
                 ff.data[2 * p] = fi[p];
                 ff.data[2 * p + 1] = fi[wu * hu + p];
             }
-            res.push(PairEstimate {
-                flow: ff,
-                cam0_from_cam1: se3_from_prediction(&pose[i], &std),
-                descriptor0: desc[i].clone(),
-            });
+            res.push(ff);
         }
         Ok(res)
     }
+}
+
+/// An error unless the two encoded frames have the same size (and network input size).
+fn check_same_size(frame0: &EncodedFrame, frame1: &EncodedFrame) -> Result<(), FlowError> {
+    if frame0.size != frame1.size || frame0.net_size != frame1.net_size {
+        return Err(FlowError::Input(format!(
+            "encoded frames of different sizes: {:?} and {:?}",
+            frame0.size, frame1.size
+        )));
+    }
+    Ok(())
 }

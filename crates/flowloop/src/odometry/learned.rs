@@ -197,7 +197,8 @@ pub fn learned_odometry(
 
 /// The network's flow from the previous frame into the current one, as the LK seeds of
 /// [`GeometricOdometry`](super::GeometricOdometry) ([`PoseSource::GuidedTracks`]). Each frame
-/// goes through the encoder once.
+/// goes through the encoder once, and the pose and place heads do not run
+/// ([`Estimator::flow_encoded`]).
 pub struct NetworkFlowPrior {
     estimator: Estimator,
     previous: Option<EncodedFrame>,
@@ -241,9 +242,8 @@ impl super::FlowPrior for NetworkFlowPrior {
         let flow = match self.previous.as_ref() {
             Some(prev) => Some(
                 self.estimator
-                    .estimate_encoded(prev, &encoded)
-                    .map_err(|e| net_err(frame.index, e))?
-                    .flow,
+                    .flow_encoded(prev, &encoded)
+                    .map_err(|e| net_err(frame.index, e))?,
             ),
             None => None,
         };
