@@ -488,8 +488,11 @@ fn learned_odometry_on_three_kitti_frames_is_finite_and_within_measured_bounds()
 /// The flow-guided geometric backend ([`PoseSource::GuidedTracks`]) through the factory the
 /// pipeline uses: the network's flow seeds the LK tracks, and on KITTI the LK tracks carry
 /// every step (the flow tracks are the second tier), so its rotations and step lengths are
-/// the classical backend's quality: within 0.3 deg of the ground truth on frames 0-9, as in
-/// `tests/odometry.rs`, with triangulated scale after the first step.
+/// the classical backend's quality: within 0.3 deg of the ground truth on frames 0-9, or 0.25
+/// deg per frame since the reference where that is more (a reference is kept for a few
+/// frames; measured: 0.13-0.18 deg per frame, e.g. 0.508 deg for frame 5 against frame 1), as
+/// in `tests/odometry.rs`, with triangulated scale after the first step except on at most one
+/// step (measured: frame 5, when the reference's points seen in it ran short).
 #[test]
 fn flow_guided_odometry_tracks_kitti_with_the_classical_accuracy() {
     use flowloop::odometry::{GeometricConfig, ScaleSource, learned_odometry};
@@ -505,7 +508,7 @@ fn flow_guided_odometry_tracks_kitti_with_the_classical_accuracy() {
     )
     .unwrap();
     assert_eq!(odo.name(), "flow-guided geometric");
-    let mut measured = 0;
+    let (mut measured, mut constant_speed) = (0, 0);
     for f in seq.take(10) {
         let f = f.unwrap();
         let i = f.index;
@@ -521,13 +524,28 @@ fn flow_guided_odometry_tracks_kitti_with_the_classical_accuracy() {
         let rot_err = (e.ref_from_cur.rotation.inverse() * g.rotation)
             .angle()
             .to_degrees();
-        assert!(rot_err < 0.3, "frame {i}: rotation error {rot_err} deg");
+        // A reference is kept for a few frames (GeometricConfig::reference_parallax): the bound
+        // grows with the frames since it.
+        let bound = 0.3f64.max(0.25 * (i - e.reference) as f64);
+        eprintln!(
+            "frame {i} (reference {}): rotation error {rot_err:.3} deg, {:?}, {} inliers",
+            e.reference, e.scale, e.inliers
+        );
+        assert!(rot_err < bound, "frame {i}: rotation error {rot_err} deg");
         assert!(e.inliers >= 100, "frame {i}: {} inliers", e.inliers);
         if measured > 1 {
-            assert_eq!(e.scale, ScaleSource::Triangulation, "frame {i}");
+            match e.scale {
+                ScaleSource::Triangulation => {}
+                ScaleSource::ConstantSpeed => constant_speed += 1,
+                other => panic!("frame {i}: scale {other:?}"),
+            }
         }
     }
     assert!(measured >= 4, "{measured} measured steps");
+    assert!(
+        constant_speed <= 1,
+        "{constant_speed} steps at constant speed"
+    );
     let stages = odo.stage_ms();
     let prior_ms = stages.iter().find(|s| s.0 == "flow_prior").map(|s| s.1);
     assert!(prior_ms.is_some_and(|ms| ms > 0.0), "{stages:?}");

@@ -237,13 +237,13 @@ fn drift_and_ate(fixture: &str, frames: usize, seed: u64) -> (f64, f64, f64) {
 }
 
 /// KITTI 07 frames 0-499 (329 m of real driving, lossy video), no ground-truth scale, the
-/// median over RANSAC seeds 0-4: one seed is one draw of a chaotic scale chain (over seeds
-/// 0-19, t_rel ran from 3.9 % to 49 %, median 12.1 %). Measured (release build): t_rel
-/// 14.43 %, r_rel 1.66 deg/100 m, Sim(3) ATE 10.63 m (medians; OpenCV LK + 5-point with unit
-/// steps: 8.61 %, 6.96 m in `benches/vo_vs_opencv.sh`). Bounds: the measured medians plus about
-/// 20 %. (The commit that added the median measured 12.06 % and 9.16 m; since a step without
-/// points carries the last length instead of restarting the unit at 1, seed 3 draws 21.2 %
-/// instead of 11.4 %, the other seeds within 0.03 %.)
+/// median over RANSAC seeds 0-4: one seed is one draw of a chaotic scale chain. Measured
+/// (release build, `flowloop run kitti ... --loop-closure none` and `flowloop eval`, which
+/// chain the same estimates): t_rel 5.81 %, r_rel 1.96 deg/100 m, Sim(3) ATE 4.78 m (medians;
+/// seeds 0-9: t_rel 4.6-8.6 %, median 6.9 %). Before the spaced references, 16-pixel cells and
+/// the window were the defaults: 12.35 %, 1.65 deg/100 m, 10.09 m (seeds 0-9: 4.8-26.9 %,
+/// median 14.1 %); OpenCV LK + 5-point with unit steps: 8.61 %, 6.96 m in
+/// `benches/vo_vs_opencv.sh`. Bounds: the measured medians plus about 20 %.
 #[test]
 #[ignore = "5 x 500 frames: run in release (cargo test --release --test odometry -- --ignored)"]
 fn kitti_07_drift_stays_below_the_measured_bounds() {
@@ -260,9 +260,9 @@ fn kitti_07_drift_stays_below_the_measured_bounds() {
     let ate = median(&mut runs, |r| r.2);
     eprintln!("KITTI 07, seeds 0-4: {runs:.2?}");
     eprintln!("medians: t_rel {t_rel:.2} %, r_rel {r_rel:.2} deg/100 m, Sim(3) ATE {ate:.2} m");
-    assert!(t_rel < 17.5, "median t_rel {t_rel} %");
-    assert!(r_rel < 2.0, "median r_rel {r_rel} deg/100 m");
-    assert!(ate < 13.0, "median ATE {ate} m");
+    assert!(t_rel < 7.0, "median t_rel {t_rel} %");
+    assert!(r_rel < 2.4, "median r_rel {r_rel} deg/100 m");
+    assert!(ate < 5.8, "median ATE {ate} m");
 }
 
 /// The ground-truth flow from the previous frame, rendered from the synthetic world: the
@@ -290,10 +290,10 @@ impl flowloop::odometry::FlowPrior for TrueFlowPrior {
     }
 }
 
-/// Sim(3) ATE (m) and frames tracked by the prior alone of the geometric backend on the
+/// Sim(3) ATE (m) and frames tracked by the prior alone of the geometric backend `cfg` on the
 /// synthetic `fast` route (paper A's large-displacement case) at 320x240, with the
 /// ground-truth step lengths, with and without the oracle flow prior.
-fn fast_route_ate(prior: bool) -> (f64, usize) {
+fn fast_route_ate(cfg: &GeometricConfig, prior: bool) -> (f64, usize) {
     use flowloop::eval::{Alignment, EvalConfig, MetricResult, evaluate_trajectories};
     use flowloop::geometry::Trajectory;
     use flowloop_synth::{SynthConfig, SynthSequence, TrajectoryKind};
@@ -305,11 +305,10 @@ fn fast_route_ate(prior: bool) -> (f64, usize) {
         ..SynthConfig::default()
     })
     .unwrap();
-    let cfg = GeometricConfig {
+    let mut odo = GeometricOdometry::new(GeometricConfig {
         ground_truth_scale: true,
-        ..GeometricConfig::default()
-    };
-    let mut odo = GeometricOdometry::new(cfg);
+        ..cfg.clone()
+    });
     if prior {
         odo = odo.with_flow_prior(Box::new(TrueFlowPrior {
             world: seq.world().clone(),
@@ -328,20 +327,41 @@ fn fast_route_ate(prior: bool) -> (f64, usize) {
     (a.stats.rmse, odo.flow_track_frames())
 }
 
-/// Measured (release build): 28.90 m without the prior (LK loses the tracks on 28 frames; 40.30 m
-/// before the backward LK call ran on the finest level alone),
-/// 2.58 m with it, 45 frames measured with the flow tracks (with the LK seeds moved by the
-/// true flow but no flow tracks, 18.7 m: the city at 320x240 gives 30-90 corners, too few for
-/// the 5-point fit on the frames where LK fails). Bounds: 3x the measured error with the
-/// prior, and at least 35 of the 150 frames fitted with the flow tracks (both fail when
-/// the second tier is off).
+/// With the defaults the oracle prior halves the ATE; measured (release build): 24.08 m
+/// without it, 10.83 m with it. LK keeps enough tracks there (16-pixel cells), so the flow
+/// tracks measure 1 frame. Bound: with the prior at most 0.6x the ATE without it.
+///
+/// The second tier, with the city's 30-90 corners at 320x240 (32-pixel cells) and a reference
+/// at every measured frame: LK alone loses the tracks on 28 frames (28.90 m); with the prior,
+/// 2.58 m, 45 frames measured with the flow tracks (with the LK seeds moved by the true flow
+/// but no flow tracks, 18.7 m: too few corners for the 5-point fit on the frames where LK
+/// fails). Bounds: 3x the measured error with the prior, and at least 35 of the 150 frames
+/// fitted with the flow tracks (both fail when the second tier is off).
 #[test]
 fn a_true_flow_prior_carries_the_tracks_through_large_displacements() {
-    let (without, _) = fast_route_ate(false);
-    let (with, flow_frames) = fast_route_ate(true);
+    let defaults = GeometricConfig::default();
+    let (without, _) = fast_route_ate(&defaults, false);
+    let (with, flow_frames) = fast_route_ate(&defaults, true);
     eprintln!(
-        "fast route, 150 frames at 320x240: ATE {without:.2} m without the prior, {with:.2} m \
-         with it ({flow_frames} frames measured with the flow tracks)"
+        "fast route, 150 frames at 320x240, defaults: ATE {without:.2} m without the prior, \
+         {with:.2} m with it ({flow_frames} frames measured with the flow tracks)"
+    );
+    assert!(
+        with < 0.6 * without,
+        "{with} m with the true flow, {without} m without"
+    );
+
+    let sparse = GeometricConfig {
+        cell_size: 32,
+        reference_parallax: 0.0,
+        window_keyframes: 0,
+        ..GeometricConfig::default()
+    };
+    let (without, _) = fast_route_ate(&sparse, false);
+    let (with, flow_frames) = fast_route_ate(&sparse, true);
+    eprintln!(
+        "32-pixel cells, a reference at every frame: ATE {without:.2} m without the prior, \
+         {with:.2} m with it ({flow_frames} frames measured with the flow tracks)"
     );
     assert!(
         without > 20.0,

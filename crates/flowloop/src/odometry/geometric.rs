@@ -17,7 +17,7 @@
 //!    point of the image takes kornia's interior fast path, and a track that leaves the image
 //!    is dropped (module `odometry::lk`);
 //! 2. with a [`FlowPrior`], the backend also keeps *flow tracks*: a grid of points (one per
-//!    half detection cell) seeded at each new reference and moved by the prior's flow alone,
+//!    16 pixels) seeded at each new reference and moved by the prior's flow alone,
 //!    so they reach textureless surfaces and motions where LK gives up. They are the second
 //!    tier: used (beside the LK tracks) only for a frame on which fewer than
 //!    [`GeometricConfig::min_inliers`] LK tracks survive or their 5-point fit fails. If
@@ -31,14 +31,20 @@
 //!    ([`relative_pose_5pt`]) and the inliers are triangulated with a unit baseline;
 //! 4. the step's length `s` is the median ratio `|X_prev| / |X_unit|` over tracks triangulated
 //!    both in the previous step (`X_prev`, expressed in the reference frame at the chain's scale)
-//!    and in this one (`X_unit`). With too few such tracks the previous length is carried over;
+//!    and in this one (`X_unit`). With too few such tracks the last speed is carried over;
 //!    with ground truth and [`GeometricConfig::ground_truth_scale`] the true length is used;
-//!    optionally ([`GeometricConfig::window_keyframes`], experimental, off by default) a
-//!    sliding-window bundle adjustment then refines the step against the landmarks of the last
-//!    keyframes (module `odometry::window`);
-//! 5. the frame becomes the new reference; outliers are dropped and new corners are detected in
-//!    cells of a grid that hold no track (kornia's cell FAST cascade, at one row scan per
-//!    threshold: module `odometry::fast_cells`), up to [`GeometricConfig::max_features`].
+//!    then a sliding-window bundle adjustment ([`GeometricConfig::window_keyframes`]) refines
+//!    the step against the landmarks of the last references, with the two oldest held, so the
+//!    map carries the scale (module `odometry::window`);
+//! 5. the frame becomes the new reference once its median displacement from the reference
+//!    reaches [`GeometricConfig::reference_parallax`] (a fraction of the image width), when
+//!    the reference has no 3-D points yet, or when half of the reference's tracks are lost; a
+//!    frame short of that keeps its measured pose relative to the reference, and the
+//!    reference and its tracks stay. So the scale chain of step 4 links references a longer
+//!    baseline apart, whose triangulated depths are more precise. At a new reference outliers
+//!    are dropped and new corners are detected in cells of a grid that hold no track (kornia's
+//!    cell FAST cascade, at one row scan per threshold: module `odometry::fast_cells`), up to
+//!    [`GeometricConfig::max_features`].
 //!
 //! [`Odometry::stage_ms`] reports the time of each stage (conversion, pyramid, LK forward and
 //! backward, 5-point, scale, detection).
@@ -62,7 +68,8 @@ use std::collections::HashMap;
 pub struct GeometricConfig {
     /// Most tracks kept.
     pub max_features: usize,
-    /// Side of the detection grid cells, pixels.
+    /// Side of the detection grid cells, pixels. 16 gives 4x the corners of 32, which a 640x194
+    /// KITTI video frame (280 tracks at most with 32) needs for enough 3-D points per step.
     pub cell_size: usize,
     /// FAST thresholds tried per cell (u8 intensity scale), strongest first.
     pub fast_thresholds: Vec<f32>,
@@ -81,6 +88,12 @@ pub struct GeometricConfig {
     pub max_forward_backward_px: f32,
     /// Median displacement below which the reference is kept, pixels.
     pub min_parallax_px: f64,
+    /// Median displacement since the reference, as a fraction of the image width, from which
+    /// a measured frame becomes the new reference (0: every measured frame does). A frame
+    /// below it gets its pose from the 5-point fit against the reference and the reference's
+    /// 3-D points, and the reference is kept: the scale chain then links references a longer
+    /// baseline apart, whose triangulated depths are more precise, instead of every frame.
+    pub reference_parallax: f64,
     /// RANSAC Sampson threshold, pixels.
     pub ransac_threshold_px: f64,
     /// RANSAC iteration cap.
@@ -93,10 +106,12 @@ pub struct GeometricConfig {
     pub ground_truth_scale: bool,
     /// RANSAC seed.
     pub seed: u64,
-    /// Keyframes of the sliding-window bundle adjustment (0, the default: none, the step's
-    /// scale is the median depth ratio alone); see the `odometry::window` docs. Experimental:
-    /// with 8 keyframes it holds the scale of KITTI 07 within 5 % for 150 frames, then drifts
-    /// (t_rel 27.6 % over 500 frames against 7.1 % without it), so it is off by default.
+    /// References in the sliding-window bundle adjustment (0: none, the step's scale is the
+    /// median depth ratio alone); see the `odometry::window` docs. With the defaults' spaced
+    /// references and 16-pixel cells, 8 of them take KITTI 07 frames 0-499 from a median
+    /// t_rel of 14.1 % (no window, every measured frame a reference, 32-pixel cells) to 6.9 %
+    /// over RANSAC seeds 0-9, but raise KITTI 00 frames 0-99's median Sim(3) ATE from 0.24 to
+    /// 0.28 m.
     pub window_keyframes: usize,
     /// Huber width of the window's reprojection error, pixels.
     pub window_huber_px: f64,
@@ -106,19 +121,20 @@ impl Default for GeometricConfig {
     fn default() -> Self {
         Self {
             max_features: 1500,
-            cell_size: 32,
+            cell_size: 16,
             fast_thresholds: vec![20.0, 10.0, 5.0],
             lk_levels: 3,
             lk_backward_levels: 0,
             max_forward_backward_px: 1.0,
             min_parallax_px: 1.5,
+            reference_parallax: 0.02,
             ransac_threshold_px: 1.0,
             ransac_iterations: 1000,
             min_inliers: 30,
             min_scale_tracks: 12,
             ground_truth_scale: false,
             seed: 0,
-            window_keyframes: 0,
+            window_keyframes: 8,
             window_huber_px: 1.5,
         }
     }
@@ -163,12 +179,18 @@ pub struct GeometricOdometry {
     tracks: Vec<Track>,
     /// 3-D points of tracks, in the reference camera frame at the chain's scale.
     points: HashMap<u64, Vec3>,
-    last_step: f64,
+    /// Length of the last measured motion per frame (index step), the constant-speed
+    /// prediction of a step without enough shared 3-D points.
+    speed: f64,
     /// A step's length has been measured: the chain's unit is defined.
     unit_defined: bool,
-    /// `ref_from_cur` of the last measured step, the prediction for a frame on which the
+    /// `prev_from_cur` of the last measured frame, the prediction for a frame on which the
     /// tracking is lost.
     last_motion: Se3,
+    /// `ref_from_cur` of the last frame (identity when it is the reference).
+    ref_from_last: Se3,
+    /// LK tracks when the reference was made.
+    tracks_at_reference: usize,
     next_id: u64,
     window: Option<Window>,
     /// The dense motion prior of the LK seeds, if any.
@@ -214,6 +236,9 @@ const STAGES: [&str; 8] = [
     "detect",
 ];
 
+/// Spacing of the flow tracks' grid, pixels (module docs, step 2).
+const FLOW_TRACK_SPACING_PX: usize = 16;
+
 /// Adds the milliseconds since `*t` to `acc`, and restarts `*t`.
 fn lap(acc: &mut f64, t: &mut std::time::Instant) {
     let now = std::time::Instant::now();
@@ -229,9 +254,11 @@ impl GeometricOdometry {
             intrinsics: None,
             tracks: Vec::new(),
             points: HashMap::new(),
-            last_step: 1.0,
+            speed: 1.0,
             unit_defined: false,
             last_motion: Se3::identity(),
+            ref_from_last: Se3::identity(),
+            tracks_at_reference: 0,
             next_id: 0,
             window: (cfg.window_keyframes > 0)
                 .then(|| Window::new(cfg.window_keyframes, cfg.window_huber_px)),
@@ -297,6 +324,8 @@ impl GeometricOdometry {
         self.tracks.clear();
         self.points.clear();
         self.replenish(img);
+        self.tracks_at_reference = self.tracks.len();
+        self.ref_from_last = Se3::identity();
         self.seed_flow_tracks(k);
         if let Some(w) = self.window.as_mut() {
             w.start(self.tracks.iter().map(|t| (t.id, normalized(k, t.at_ref))));
@@ -304,13 +333,13 @@ impl GeometricOdometry {
     }
 
     /// A fresh grid of flow tracks in the reference (with a [`FlowPrior`] only): one point per
-    /// half detection cell, at the cell centres.
+    /// [`FLOW_TRACK_SPACING_PX`] square, at the square centres.
     fn seed_flow_tracks(&mut self, k: &PinholeIntrinsics) {
         self.flow_tracks.clear();
         if self.prior.is_none() {
             return;
         }
-        let step = (self.cfg.cell_size / 2).max(4);
+        let step = FLOW_TRACK_SPACING_PX;
         for y in (step / 2..k.height as usize).step_by(step) {
             for x in (step / 2..k.width as usize).step_by(step) {
                 let xy = [x as f32, y as f32];
@@ -598,7 +627,7 @@ impl Odometry for GeometricOdometry {
             // changed view). Holding the reference would lose more of them on every frame, so
             // the frame gets the last step's motion and becomes a fresh reference.
             let correspondences = correspondences(&followed, None);
-            let ref_from_cur = self.last_motion;
+            let ref_from_cur = self.ref_from_last * self.last_motion;
             self.restart(frame, pyramid, &u8img, &k);
             lap(&mut self.stage_ms[Stage::Detect as usize], &mut t);
             return Ok(Some(OdometryEstimate {
@@ -618,7 +647,7 @@ impl Odometry for GeometricOdometry {
             hold(self, followed);
             return Ok(Some(OdometryEstimate {
                 reference: ref_index,
-                ref_from_cur: Se3::identity(),
+                ref_from_cur: self.ref_from_last,
                 information: information(0, ScaleSource::None),
                 scale: ScaleSource::None,
                 parallax_px: parallax,
@@ -660,7 +689,7 @@ impl Odometry for GeometricOdometry {
                 hold(self, followed);
                 return Ok(Some(OdometryEstimate {
                     reference: ref_index,
-                    ref_from_cur: Se3::identity(),
+                    ref_from_cur: self.ref_from_last,
                     information: information(0, ScaleSource::None),
                     scale: ScaleSource::None,
                     parallax_px: parallax,
@@ -694,23 +723,53 @@ impl Odometry for GeometricOdometry {
                 (n > 1e-9 && x_unit.z > 0.0).then(|| prev.norm() / n)
             })
             .collect();
+        let frames_since_reference = frame.index.saturating_sub(ref_index).max(1) as f64;
+        let predicted_step = self.speed * frames_since_reference;
         let (step, scale) = if let Some(s) = gt_step {
             (s, ScaleSource::GroundTruth)
         } else if ratios.len() >= self.cfg.min_scale_tracks {
             (
-                median(ratios).unwrap_or(self.last_step),
+                median(ratios).unwrap_or(predicted_step),
                 ScaleSource::Triangulation,
             )
         } else if !self.unit_defined {
             // The very first measured step defines the unit.
             (1.0, ScaleSource::Triangulation)
         } else {
-            (self.last_step, ScaleSource::ConstantSpeed)
+            (predicted_step, ScaleSource::ConstantSpeed)
         };
         let mut cur_from_ref = Se3::new(
             cur_from_ref_unit.rotation,
             cur_from_ref_unit.translation * step,
         );
+        // The frame becomes the reference once it has moved far enough from it, when the
+        // reference has no 3-D points to measure the next step's scale with, or when half of
+        // its tracks are gone. (Also when too few of its points are still seen to measure this
+        // step's scale: measured, that raised KITTI 07's median t_rel over RANSAC seeds 0-9
+        // from 6.9 to 9.0 %.)
+        let becomes_reference = self.points.is_empty()
+            || parallax >= self.cfg.reference_parallax * f64::from(k.width)
+            || 2 * lk_count.min(followed.len()) < self.tracks_at_reference;
+        if !becomes_reference {
+            let ref_from_cur = cur_from_ref.inverse();
+            self.last_motion = self.ref_from_last.inverse() * ref_from_cur;
+            self.speed = self.last_motion.translation.norm();
+            self.ref_from_last = ref_from_cur;
+            let inliers = two_view.inlier_count();
+            hold(self, followed);
+            lap(&mut self.stage_ms[Stage::Scale as usize], &mut t);
+            return Ok(Some(OdometryEstimate {
+                reference: ref_index,
+                ref_from_cur,
+                information: information(inliers, scale),
+                scale,
+                parallax_px: parallax,
+                inliers,
+                new_reference: false,
+                flow: prior,
+                correspondences,
+            }));
+        }
         // The window refines the step against the map (not with ground-truth steps).
         if let Some(w) = self
             .window
@@ -735,10 +794,11 @@ impl Odometry for GeometricOdometry {
                 cur_from_ref = refined;
             }
         }
-        self.last_step = cur_from_ref.translation.norm();
+        let step = cur_from_ref.translation.norm();
         self.unit_defined = true;
-        self.last_motion = cur_from_ref.inverse();
-        let step = self.last_step;
+        self.last_motion = self.ref_from_last.inverse() * cur_from_ref.inverse();
+        self.speed = step / frames_since_reference;
+        self.ref_from_last = Se3::identity();
 
         // New 3-D points in the current frame, at the chain's scale.
         self.points = two_view
@@ -767,6 +827,7 @@ impl Odometry for GeometricOdometry {
             world_from_cam_gt: frame.world_from_cam,
         });
         self.replenish(&u8img);
+        self.tracks_at_reference = self.tracks.len();
         self.seed_flow_tracks(&k);
         lap(&mut self.stage_ms[Stage::Detect as usize], &mut t);
 
