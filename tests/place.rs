@@ -1628,9 +1628,13 @@ mod pipeline_loop {
             "  closer memory {:.0} B/keyframe",
             r.closer_bytes_per_keyframe
         );
-        // One lap: the only revisit keyframes are the last ones, 5-10 m before the start; the
-        // corners see the same facades from across a block and must not close.
-        assert!(r.report.findable >= 1, "{:?}", r.report);
+        // One lap: the only revisit keyframes are the last four, 1-5 m beside the start and up
+        // to 23 degrees off it; the corners see the same facades from across a block and must
+        // not close. Measured (release, without ground-truth scale): 4 of 4 closed with either
+        // closer, two of them by the nearby candidates (`LoopCloserParams::nearby_candidates`)
+        // that appearance ranks below the top 5; without those, 2 of 4.
+        assert!(r.report.findable >= 4, "{:?}", r.report);
+        assert!(r.report.found + 1 >= r.report.findable, "{:?}", r.report);
         assert_eq!(r.report.precision, 1.0, "{:?}", r.report);
         // About 2,250 ORB keypoints at 640x480 (56 B each) and the descriptor.
         assert!(
@@ -1645,8 +1649,8 @@ mod pipeline_loop {
     fn run_synth_loop_raw_closer() {
         let closer = DescriptorLoopCloser::raw(LoopCloserParams::default());
         check(
-            "run synth loop 300 x 640x480, raw+orb, gt-scale",
-            &run(300, 640, 480, true, closer),
+            "run synth loop 300 x 640x480, raw+orb",
+            &run(300, 640, 480, false, closer),
         );
     }
 
@@ -1657,8 +1661,8 @@ mod pipeline_loop {
         let closer =
             DescriptorLoopCloser::student(None, LoopCloserParams::default()).expect("student");
         check(
-            "run synth loop 300 x 640x480, student+orb, gt-scale",
-            &run(300, 640, 480, true, closer),
+            "run synth loop 300 x 640x480, student+orb",
+            &run(300, 640, 480, false, closer),
         );
     }
 }

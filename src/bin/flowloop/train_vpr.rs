@@ -104,6 +104,10 @@ pub struct Args {
     /// Start the student from these weights (fine-tuning), e.g. `weights/vpr/student.safetensors`.
     #[arg(long)]
     init_student: Option<PathBuf>,
+    /// Start the teachers from these weights (fine-tuning), e.g.
+    /// `weights/vpr/teachers.safetensors`; it must hold `--teachers` teachers.
+    #[arg(long)]
+    init_teachers: Option<PathBuf>,
 }
 
 /// Real aligned pairs: the training bank of the selected pairs and the held-out rest.
@@ -299,7 +303,7 @@ pub fn run(args: Args) -> Result<()> {
             checkpoint_every: args.checkpoint_every,
             eval_every: args.eval_every,
             resume: args.resume,
-            init: None,
+            init: args.init_teachers.clone(),
         };
         let mut teachers = TeacherSet::new(&teacher_cfg, args.teachers, args.seed)?;
         let s = train_teachers(
@@ -375,6 +379,7 @@ pub fn run(args: Args) -> Result<()> {
                     "shift_px": args.real_shift, "exclusion": args.real_exclusion,
                 },
                 "init_student": args.init_student,
+                "init_teachers": args.init_teachers,
                 "eval_real_held_out_tolerance_1": real_eval,
             }),
         )?;

@@ -8,12 +8,14 @@
 //! the default 2,000 ORB keypoints, 250 MB for 2,000 keyframes; fewer keypoints trade recall for
 //! memory, see [`VerifyParams::orb_keypoints`]).
 
+use super::database::l2_normalize;
+use super::topk::Match;
 use super::verify::{KeyframeFeatures, Rejection, VerifyParams, verify_pair};
 use super::{
     Describer, DescriptorDatabase, EntryMeta, KeyframeInfo, LoopCloser, LoopClosure, PlaceError,
     QueryOptions, RawDescriptor, RejectedCandidate, SpatialGate, TemporalWindow,
 };
-use crate::geometry::Sim3;
+use crate::geometry::{Sim3, Vec3};
 use crate::input::Frame;
 
 /// Parameters of [`DescriptorLoopCloser`].
@@ -33,6 +35,18 @@ pub struct LoopCloserParams {
     pub spatial_radius: Option<f64>,
     /// Most loops accepted per keyframe (best retrieval score first).
     pub max_loops_per_keyframe: usize,
+    /// Keyframes proposed by the trajectory estimate rather than by appearance: after the
+    /// retrieval candidates, up to this many of the keyframes nearest to the query's current
+    /// position are verified too (nearest first; 0 disables). Only keyframes within
+    /// [`Self::nearby_drift`] of the path travelled since them are eligible, so the search
+    /// widens as the odometry's drift can grow. This finds the revisits that appearance ranks
+    /// low: a street seen again from a few metres beside and 10-25 degrees off the first pass.
+    pub nearby_candidates: usize,
+    /// Radius of the nearby search as a fraction of the path length between the query and the
+    /// candidate (in the odometry's own units, so it holds for any monocular scale): the drift
+    /// the odometry is assumed to stay within. Zero, a negative value or NaN disables the
+    /// nearby candidates.
+    pub nearby_drift: f64,
     /// Feature extraction and verification.
     pub verify: VerifyParams,
 }
@@ -46,6 +60,8 @@ impl Default for LoopCloserParams {
             exclude_recent_keyframes: 10,
             spatial_radius: None,
             max_loops_per_keyframe: 1,
+            nearby_candidates: 3,
+            nearby_drift: 0.1,
             verify: VerifyParams::default(),
         }
     }
@@ -78,6 +94,9 @@ pub struct DescriptorLoopCloser {
     features: Vec<KeyframeFeatures>,
     /// `world_from_kf` of each keyframe when it was added.
     poses: Vec<Sim3>,
+    /// Path length from the first keyframe to each keyframe when it was added (the sum of the
+    /// distances between consecutive keyframe positions), odometry units.
+    path: Vec<f64>,
     stats: CloserStats,
     /// Candidates the last keyframe rejected.
     rejected: Vec<RejectedCandidate>,
@@ -123,6 +142,7 @@ impl DescriptorLoopCloser {
             database: DescriptorDatabase::new(dim),
             features: Vec::new(),
             poses: Vec::new(),
+            path: Vec::new(),
             stats: CloserStats::default(),
             rejected: Vec::new(),
             name,
@@ -142,6 +162,48 @@ impl DescriptorLoopCloser {
     /// The features kept for keyframe number `id`.
     pub fn features(&self, id: usize) -> Option<&KeyframeFeatures> {
         self.features.get(id)
+    }
+
+    /// The [`LoopCloserParams::nearby_candidates`] of a query at `position` after `path` units
+    /// of travel: the keyframes nearest to it that `opts` admits, lie within
+    /// [`LoopCloserParams::nearby_drift`] of the path since them and are not among `retrieved`,
+    /// nearest first, each with its retrieval score.
+    fn nearby(
+        &self,
+        descriptor: &[f32],
+        position: Vec3,
+        path: f64,
+        opts: &QueryOptions,
+        retrieved: &[Match],
+    ) -> Vec<Match> {
+        let p = &self.params;
+        if p.nearby_candidates == 0
+            || p.nearby_drift.is_nan()
+            || p.nearby_drift <= 0.0
+            || !position.iter().all(|v| v.is_finite())
+        {
+            return Vec::new();
+        }
+        let mut near: Vec<(f64, usize)> = (0..self.poses.len())
+            .filter(|&id| self.database.admits(id, opts) && !retrieved.iter().any(|m| m.id == id))
+            .filter_map(|id| {
+                let d = (self.poses[id].translation - position).norm();
+                (d <= p.nearby_drift * (path - self.path[id])).then_some((d, id))
+            })
+            .collect();
+        near.sort_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
+        near.truncate(p.nearby_candidates);
+        let mut q = descriptor.to_vec();
+        let unit = l2_normalize(&mut q);
+        near.into_iter()
+            .map(|(_, id)| Match {
+                id,
+                score: match (unit, self.database.descriptor(id)) {
+                    (true, Some(row)) => row.iter().zip(&q).map(|(a, b)| a * b).sum(),
+                    _ => 0.0,
+                },
+            })
+            .collect()
     }
 
     /// Bytes held per keyframe store (descriptors, metadata, features).
@@ -196,11 +258,18 @@ impl LoopCloser for DescriptorLoopCloser {
             min_score: p.min_score,
             before_id: Some(id.saturating_sub(p.exclude_recent_keyframes)),
         };
-        let candidates = if self.database.is_empty() {
+        let mut candidates = if self.database.is_empty() {
             Vec::new()
         } else {
             self.database.query(&descriptor, &opts)?
         };
+        let position = keyframe.world_from_cam.translation;
+        let path = match self.poses.last() {
+            Some(prev) => self.path[self.path.len() - 1] + (position - prev.translation).norm(),
+            None => 0.0,
+        };
+        let nearby = self.nearby(&descriptor, position, path, &opts, &candidates);
+        candidates.extend(nearby);
         let mut loops = Vec::new();
         let mut rejected = Vec::new();
         for c in candidates {
@@ -249,6 +318,7 @@ impl LoopCloser for DescriptorLoopCloser {
         )?;
         self.features.push(feats);
         self.poses.push(world_from_kf);
+        self.path.push(path);
         self.stats.keyframes += 1;
         self.rejected = rejected;
         loops.sort_by_key(|l| (l.matched, l.query));
@@ -262,5 +332,120 @@ impl LoopCloser for DescriptorLoopCloser {
     /// The stored (unit) retrieval descriptor: the normalised thumbnail for the raw closer.
     fn descriptor(&self, id: usize) -> Option<&[f32]> {
         self.database.descriptor(id)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::geometry::Quat;
+
+    /// Position after `s` units along a 10 x 10 square loop that starts at the origin.
+    fn square(s: f64) -> Vec3 {
+        let s = s.rem_euclid(40.0);
+        match (s / 10.0) as usize {
+            0 => Vec3::new(s, 0.0, 0.0),
+            1 => Vec3::new(10.0, s - 10.0, 0.0),
+            2 => Vec3::new(30.0 - s, 10.0, 0.0),
+            _ => Vec3::new(0.0, 40.0 - s, 0.0),
+        }
+    }
+
+    /// A closer holding 40 keyframes one unit apart around the square (one per second), and
+    /// the query options of a 41st keyframe at `query_s`.
+    fn lap(params: LoopCloserParams, query_s: f64) -> (DescriptorLoopCloser, QueryOptions) {
+        let mut c = DescriptorLoopCloser::raw(params);
+        c.database = DescriptorDatabase::new(2);
+        for i in 0..40u32 {
+            let p = square(f64::from(i));
+            let meta = EntryMeta {
+                label: u64::from(i),
+                timestamp: f64::from(i),
+                position: Some(p.into()),
+            };
+            c.database
+                .add(&[1.0, 0.1 * f64::from(i) as f32], meta)
+                .unwrap();
+            c.poses.push(Sim3::new(Quat::identity(), p, 1.0));
+            c.path.push(f64::from(i));
+        }
+        let opts = QueryOptions {
+            k: c.params.candidates,
+            temporal: Some(TemporalWindow {
+                query_time: query_s,
+                window_s: c.params.exclude_recent_s,
+            }),
+            spatial: None,
+            min_score: c.params.min_score,
+            before_id: Some(40 - c.params.exclude_recent_keyframes),
+        };
+        (c, opts)
+    }
+
+    fn ids(m: &[Match]) -> Vec<usize> {
+        m.iter().map(|m| m.id).collect()
+    }
+
+    #[test]
+    fn nearby_candidates_are_the_nearest_keyframes_within_the_drift_of_the_path_since_them() {
+        let params = LoopCloserParams::default();
+        assert_eq!((params.nearby_candidates, params.nearby_drift), (3, 0.1));
+        // Back at the start after one lap (path 40.5), 0.5 units beside keyframe 0. The drift
+        // gate admits keyframe j within 0.1 * (40.5 - j): keyframes 0-4 (keyframe 4 is 3.61
+        // away, its gate 3.65), of which the nearest three are asked for. Keyframes 30-39 are
+        // too recent.
+        let (c, opts) = lap(params.clone(), 40.5);
+        let q = Vec3::new(0.4, 0.3, 0.0);
+        let near = c.nearby(&[1.0, 0.0], q, 40.5, &opts, &[]);
+        assert_eq!(ids(&near), vec![0, 1, 2]);
+        // Each carries its retrieval cosine (descriptor (1, 0.1 j) against (1, 0)).
+        for m in &near {
+            let j = m.id as f32;
+            assert!(
+                (m.score - 1.0 / (1.0 + 0.01 * j * j).sqrt()).abs() < 1e-6,
+                "{m:?}"
+            );
+        }
+        // Keyframes retrieval already proposed are not proposed twice.
+        let retrieved = [Match { id: 1, score: 0.9 }];
+        assert_eq!(
+            ids(&c.nearby(&[1.0, 0.0], q, 40.5, &opts, &retrieved)),
+            vec![0, 2, 3]
+        );
+        // Halfway round (path 20.5, at keyframe 20's place, which the 5 s window excludes):
+        // keyframe 15 is 5 units away, its gate 0.55; nothing is proposed.
+        let (c, opts) = lap(params.clone(), 20.5);
+        let mid = c.nearby(&[1.0, 0.0], square(20.0), 20.5, &opts, &[]);
+        assert!(mid.is_empty(), "{mid:?}");
+        // The gate grows with the path: 4 units beside the start, one lap admits keyframe 0
+        // only (keyframe 1 is 4.12 away, its gate 3.95); three laps (path 120) admit more, and
+        // the nearest three are proposed.
+        let (c, opts) = lap(params.clone(), 40.5);
+        let beside = Vec3::new(0.0, -4.0, 0.0);
+        assert_eq!(
+            ids(&c.nearby(&[1.0, 0.0], beside, 40.5, &opts, &[])),
+            vec![0]
+        );
+        assert_eq!(
+            ids(&c.nearby(&[1.0, 0.0], beside, 120.0, &opts, &[])),
+            vec![0, 1, 2]
+        );
+        // Off: no candidates, and a non-finite position proposes none.
+        for p in [
+            LoopCloserParams {
+                nearby_candidates: 0,
+                ..params.clone()
+            },
+            LoopCloserParams {
+                nearby_drift: 0.0,
+                ..params.clone()
+            },
+        ] {
+            let (c, opts) = lap(p, 40.5);
+            assert!(c.nearby(&[1.0, 0.0], q, 40.5, &opts, &[]).is_empty());
+        }
+        let (c, opts) = lap(params, 40.5);
+        let nan = Vec3::new(f64::NAN, 0.0, 0.0);
+        assert!(c.nearby(&[1.0, 0.0], nan, 40.5, &opts, &[]).is_empty());
     }
 }

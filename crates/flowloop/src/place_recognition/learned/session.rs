@@ -80,8 +80,8 @@ pub struct RunOptions {
     pub eval_every: usize,
     /// Continue from the run's checkpoint if there is one.
     pub resume: bool,
-    /// Student runs: start from these student weights (fine-tuning) unless resuming from a
-    /// checkpoint.
+    /// Start from these weights (fine-tuning) unless resuming from a checkpoint: a student file
+    /// for a student run, a `teachers.safetensors` for a teacher run.
     pub init: Option<PathBuf>,
 }
 
@@ -185,6 +185,9 @@ pub fn train_teachers(
     progress: &mut dyn FnMut(&Progress),
 ) -> Result<RunSummary, PlaceError> {
     let name = "teachers";
+    if let Some(init) = &opts.init {
+        teachers.init_from(init)?;
+    }
     let mut run = Run::open(name, opts, &mut teachers.varmap)?;
     let p = &opts.params;
     let mut opt = optimizer(&teachers.varmap, p)?;

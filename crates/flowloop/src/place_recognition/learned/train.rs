@@ -459,6 +459,49 @@ impl TeacherSet {
         }
         Ok(Self { varmap, nets })
     }
+
+    /// Starts from the teachers of `path` (a `teachers.safetensors` written by
+    /// [`train_teachers`](super::session::train_teachers), prefixes `teacher0`, ...) instead of
+    /// the random initialisation: fine-tuning, e.g. on real pairs. The file must hold every
+    /// teacher of this set.
+    ///
+    /// # Errors
+    /// [`PlaceError::Network`] naming the file and tensor if a teacher parameter is missing or
+    /// mis-shaped.
+    pub fn init_from(&self, path: &std::path::Path) -> Result<(), PlaceError> {
+        load_prefixed(&self.varmap, path, "teacher", "the teachers")
+    }
+}
+
+/// Sets every variable of `varmap` whose name starts with `prefix` from the tensor of the same
+/// name in the safetensors file `path`; `what` names the network in errors.
+fn load_prefixed(
+    varmap: &VarMap,
+    path: &std::path::Path,
+    prefix: &str,
+    what: &str,
+) -> Result<(), PlaceError> {
+    let file = candle_core::safetensors::load(path, &Device::Cpu)
+        .map_err(|e| PlaceError::Network(format!("{}: {e}", path.display())))?;
+    let data = varmap
+        .data()
+        .lock()
+        .map_err(|_| PlaceError::Network("variable map poisoned".into()))?;
+    for (name, var) in data.iter().filter(|(n, _)| n.starts_with(prefix)) {
+        let t = file.get(name).ok_or_else(|| {
+            PlaceError::Network(format!("{}: no tensor '{name}'", path.display()))
+        })?;
+        if t.dims() != var.dims() {
+            return Err(PlaceError::Network(format!(
+                "{}: tensor '{name}' has shape {:?}, {what} needs {:?}",
+                path.display(),
+                t.dims(),
+                var.dims()
+            )));
+        }
+        var.set(t).map_err(net_err)?;
+    }
+    Ok(())
 }
 
 /// One teacher training step on `batch`; returns the losses.
@@ -583,28 +626,7 @@ impl StudentTrainer {
     /// [`PlaceError::Network`] naming the file and tensor if a student parameter is missing or
     /// mis-shaped, [`PlaceError::Format`] if the file cannot be read.
     pub fn init_from(&self, path: &std::path::Path) -> Result<(), PlaceError> {
-        let file = candle_core::safetensors::load(path, &Device::Cpu)
-            .map_err(|e| PlaceError::Network(format!("{}: {e}", path.display())))?;
-        let data = self
-            .varmap
-            .data()
-            .lock()
-            .map_err(|_| PlaceError::Network("variable map poisoned".into()))?;
-        for (name, var) in data.iter().filter(|(n, _)| n.starts_with("student.")) {
-            let t = file.get(name).ok_or_else(|| {
-                PlaceError::Network(format!("{}: no tensor '{name}'", path.display()))
-            })?;
-            if t.dims() != var.dims() {
-                return Err(PlaceError::Network(format!(
-                    "{}: tensor '{name}' has shape {:?}, the student needs {:?}",
-                    path.display(),
-                    t.dims(),
-                    var.dims()
-                )));
-            }
-            var.set(t).map_err(net_err)?;
-        }
-        Ok(())
+        load_prefixed(&self.varmap, path, "student.", "the student")
     }
 
     /// The KD mode.
