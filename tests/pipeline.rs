@@ -242,6 +242,22 @@ fn loop_closure_corrects_drift_through_the_pose_graph() {
     }
     let r = slam.finish();
     assert!(!r.loop_closures.is_empty() && updated > 0, "no loop closed");
+    // One loop-closer time per keyframe, one graph time per optimisation tried.
+    assert_eq!(r.place_ms.len(), r.keyframes.len());
+    assert!(
+        r.graph_ms.len() >= updated,
+        "{} < {updated}",
+        r.graph_ms.len()
+    );
+    assert!(
+        r.place_ms
+            .iter()
+            .chain(&r.graph_ms)
+            .all(|t| t.is_finite() && *t >= 0.0),
+        "{:?} {:?}",
+        r.place_ms,
+        r.graph_ms
+    );
     assert!(
         r.rejected_edges.is_empty(),
         "a correct loop was rejected: {:?}",

@@ -222,6 +222,8 @@ fn a_run_held_at_the_first_pose_is_evaluated_unaligned() {
         odometry_held: 9,
         odometry_lost: 0,
         odometry_stage_ms: Vec::new(),
+        place_ms: Vec::new(),
+        graph_ms: Vec::new(),
     };
     let ev = evaluate_run(&result).unwrap().unwrap();
     assert_eq!(ev.alignment, flowloop::eval::Alignment::None);

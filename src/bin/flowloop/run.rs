@@ -439,6 +439,14 @@ pub fn run(a: Args) -> Result<()> {
                 .collect::<serde_json::Map<_, _>>()
                 .into();
         }
+        for (key, v) in [
+            ("place_ms_per_keyframe", &result.place_ms),
+            ("graph_ms_per_optimization", &result.graph_ms),
+        ] {
+            if let Some((median, max)) = median_max(v) {
+                j[key] = serde_json::json!({"count": v.len(), "median": median, "max": max});
+            }
+        }
         if let Some(w) = &odometry_warning {
             j["warning"] = w.clone().into();
         }
@@ -477,6 +485,18 @@ pub fn run(a: Args) -> Result<()> {
                 .map(|(k, v)| format!("{k} {:.1}", v / n.max(1) as f64))
                 .collect();
             println!("odometry, ms per frame: {}", stages.join(", "));
+        }
+        if let Some((median, max)) = median_max(&result.place_ms) {
+            println!(
+                "loop closer, ms per keyframe (descriptor, ORB, retrieval, verification): median \
+                 {median:.1}, max {max:.1}"
+            );
+        }
+        if let Some((median, max)) = median_max(&result.graph_ms) {
+            println!(
+                "pose graph, ms per optimisation ({}): median {median:.1}, max {max:.1}",
+                result.graph_ms.len()
+            );
         }
         if result.odometry_lost + result.odometry_held > 0 {
             println!(
@@ -534,4 +554,12 @@ pub fn run(a: Args) -> Result<()> {
         std::process::exit(128 + signal as i32);
     }
     Ok(())
+}
+
+/// Median and maximum of `v` (`None` when empty).
+fn median_max(v: &[f64]) -> Option<(f64, f64)> {
+    let mut s = v.to_vec();
+    s.sort_by(f64::total_cmp);
+    let max = *s.last()?;
+    Some((s[s.len() / 2], max))
 }

@@ -220,6 +220,11 @@ pub struct SlamResult {
     /// The odometry backend's time per stage over the run, milliseconds
     /// ([`Odometry::stage_ms`]).
     pub odometry_stage_ms: Vec<(&'static str, f64)>,
+    /// Wall time of the loop closer on each keyframe it processed (description, features,
+    /// retrieval and verification), milliseconds, in keyframe order.
+    pub place_ms: Vec<f64>,
+    /// Wall time of each pose-graph optimisation, milliseconds, in order.
+    pub graph_ms: Vec<f64>,
 }
 
 impl SlamResult {
@@ -400,6 +405,8 @@ impl SlamBuilder {
             edges: Vec::new(),
             loops: Vec::new(),
             rejected_candidates: Vec::new(),
+            place_ms: Vec::new(),
+            graph_ms: Vec::new(),
             rejected: Vec::new(),
             parallax_since_keyframe: 0.0,
             reference: None,
@@ -419,6 +426,10 @@ pub struct Slam {
     edges: Vec<GraphEdge>,
     loops: Vec<LoopClosure>,
     rejected_candidates: Vec<RejectedCandidate>,
+    /// [`SlamResult::place_ms`] so far.
+    place_ms: Vec<f64>,
+    /// [`SlamResult::graph_ms`] so far.
+    graph_ms: Vec<f64>,
     rejected: Vec<usize>,
     /// Parallax accumulated since the last keyframe, pixels.
     parallax_since_keyframe: f64,
@@ -624,6 +635,7 @@ impl Slam {
                 loop_closures = lc.process_keyframe(&info, frame)?;
                 rejected_candidates = lc.take_rejected();
                 timings.place_ms = ms_since(t1);
+                self.place_ms.push(timings.place_ms);
             }
             // A loop to a frame that is not a keyframe of the graph (one a failed frame left
             // in the closer's database) cannot become an edge, and is dropped.
@@ -652,6 +664,7 @@ impl Slam {
                 let t2 = Instant::now();
                 graph_updated = self.optimize()?;
                 timings.graph_ms = ms_since(t2);
+                self.graph_ms.push(timings.graph_ms);
             }
         }
         let kf = self.keyframes.len() - 1;
@@ -781,6 +794,8 @@ impl Slam {
             odometry_held: self.frames.iter().filter(|f| f.held).count(),
             odometry_lost: self.frames.iter().filter(|f| f.lost).count(),
             odometry_stage_ms: self.odometry.stage_ms(),
+            place_ms: std::mem::take(&mut self.place_ms),
+            graph_ms: std::mem::take(&mut self.graph_ms),
         };
         for o in &mut self.observers {
             o.on_finish(&result);
