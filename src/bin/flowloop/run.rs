@@ -558,8 +558,6 @@ pub fn run(a: Args) -> Result<()> {
 
 /// Median and maximum of `v` (`None` when empty).
 fn median_max(v: &[f64]) -> Option<(f64, f64)> {
-    let mut s = v.to_vec();
-    s.sort_by(f64::total_cmp);
-    let max = *s.last()?;
-    Some((s[s.len() / 2], max))
+    use flowloop::place_recognition::LoopReport;
+    (!v.is_empty()).then(|| (LoopReport::median(v), LoopReport::max(v)))
 }

@@ -8,7 +8,7 @@
 //! the default 2,000 ORB keypoints, 250 MB for 2,000 keyframes; fewer keypoints trade recall for
 //! memory, see [`VerifyParams::orb_keypoints`]).
 
-use super::database::l2_normalize;
+use super::database::{dot, l2_normalize};
 use super::topk::Match;
 use super::verify::{KeyframeFeatures, Rejection, Verified, VerifyParams, verify_pair};
 use super::{
@@ -200,7 +200,7 @@ impl DescriptorLoopCloser {
             .map(|(_, id)| Match {
                 id,
                 score: match (unit, self.database.descriptor(id)) {
-                    (true, Some(row)) => row.iter().zip(&q).map(|(a, b)| a * b).sum(),
+                    (true, Some(row)) => dot(row, &q),
                     _ => 0.0,
                 },
             })
