@@ -6,7 +6,8 @@ use flowloop::geometry::{Mat6, PinholeIntrinsics, Se3, Vec3, Vec6};
 use flowloop::input::{Frame, FrameImage};
 use flowloop::odometry::{Odometry, OdometryError, OdometryEstimate, ScaleSource};
 use flowloop::pipeline::{
-    KeyframePolicy, LoopClosureKind, PipelineError, Slam, SlamBuilder, SlamConfig,
+    KeyframePolicy, LoopClosingThread, LoopClosureKind, PipelineError, Slam, SlamBuilder,
+    SlamConfig,
 };
 
 fn assert_send<T: Send>() {}
@@ -242,8 +243,10 @@ fn loop_closure_corrects_drift_through_the_pose_graph() {
     }
     let r = slam.finish();
     assert!(!r.loop_closures.is_empty() && updated > 0, "no loop closed");
-    // One loop-closer time per keyframe, one graph time per optimisation tried.
+    // One loop-closer time per keyframe, one graph time per optimisation tried, one pipeline
+    // time per frame.
     assert_eq!(r.place_ms.len(), r.keyframes.len());
+    assert_eq!(r.frame_ms.len(), r.trajectory.len());
     assert!(
         r.graph_ms.len() >= updated,
         "{} < {updated}",
@@ -279,6 +282,63 @@ fn loop_closure_corrects_drift_through_the_pose_graph() {
     assert_eq!(l.precision, Some(1.0), "{:?}", l.wrong);
     assert!(l.revisits > 0 && l.revisits_closed > 0, "{l:?}");
     assert!(l.revisits_closed <= l.revisits);
+}
+
+#[test]
+fn background_loop_closing_gives_the_inline_result_and_reports_each_keyframe_once() {
+    let run = |thread: LoopClosingThread| {
+        let config = SlamConfig {
+            loop_closing_thread: thread,
+            ..loop_config()
+        };
+        let mut slam = SlamBuilder::new(config)
+            .odometry(drifting())
+            .loop_closer(Box::new(oracle()))
+            .build()
+            .unwrap();
+        let (mut keyframes, mut closed, mut loops) = (Vec::new(), Vec::new(), Vec::new());
+        for i in 0..140 {
+            let out = slam.process(&frame(i, circle_pose(i))).unwrap();
+            if out.is_keyframe {
+                keyframes.push(i);
+            }
+            closed.extend(out.closed_keyframe);
+            // A frame carries the loops of the keyframe it closed, never a later one's.
+            assert!(
+                out.loop_closures
+                    .iter()
+                    .all(|l| Some(l.query) == out.closed_keyframe && l.query <= i)
+            );
+            loops.extend(out.loop_closures);
+        }
+        slam.flush().unwrap();
+        let r = slam.finish();
+        (r, keyframes, closed, loops)
+    };
+    let (inline, kf_inline, closed_inline, loops_inline) = run(LoopClosingThread::Caller);
+    let (background, kf_background, closed_background, loops_background) =
+        run(LoopClosingThread::Background);
+    // Inline, every keyframe is closed at its own frame.
+    assert_eq!(closed_inline, kf_inline);
+    assert_eq!(loops_inline.len(), inline.loop_closures.len());
+    // In the background, at the next keyframe: all but the last, which `flush` closed.
+    assert_eq!(kf_background, kf_inline);
+    assert_eq!(closed_background, kf_inline[..kf_inline.len() - 1]);
+    assert!(loops_background.len() <= background.loop_closures.len());
+    // The same run: loops, edges, keyframe poses and trajectory, exactly.
+    assert!(!inline.loop_closures.is_empty());
+    let pairs = |r: &flowloop::pipeline::SlamResult| -> Vec<(usize, usize)> {
+        r.loop_closures
+            .iter()
+            .map(|l| (l.query, l.matched))
+            .collect()
+    };
+    assert_eq!(pairs(&inline), pairs(&background));
+    assert_eq!(inline.edges.len(), background.edges.len());
+    assert_eq!(inline.keyframe_poses, background.keyframe_poses);
+    assert_eq!(inline.trajectory.poses(), background.trajectory.poses());
+    assert_eq!(inline.place_ms.len(), background.place_ms.len());
+    assert_eq!(inline.graph_ms.len(), background.graph_ms.len());
 }
 
 /// The oracle closer, reporting the first loop it finds as a candidate that verification
@@ -511,6 +571,21 @@ fn assert_consistent(r: &flowloop::pipeline::SlamResult, frames: &[usize]) {
 
 #[test]
 fn a_failing_loop_closer_leaves_the_state_unchanged_and_the_run_goes_on() {
+    // On the caller's thread the keyframe's own frame fails; in the background its error comes
+    // with the next keyframe (frame 10), and that frame fails instead.
+    for (thread, fails) in [
+        (LoopClosingThread::Caller, 8),
+        (LoopClosingThread::Background, 10),
+    ] {
+        a_failing_loop_closer_in(thread, fails);
+    }
+}
+
+fn a_failing_loop_closer_in(thread: LoopClosingThread, fails: usize) {
+    let loop_config = || SlamConfig {
+        loop_closing_thread: thread,
+        ..loop_config()
+    };
     // The clean run, for the odometry poses.
     let mut clean = SlamBuilder::new(loop_config())
         .odometry(drifting())
@@ -544,7 +619,7 @@ fn a_failing_loop_closer_leaves_the_state_unchanged_and_the_run_goes_on() {
         }
     }
     // Keyframes every 2 frames (4 px each, 8 px threshold): the fifth is frame 8.
-    assert_eq!(failed, vec![8]);
+    assert_eq!(failed, vec![fails], "{thread:?}");
     let r = slam.finish();
     assert_consistent(&r, &processed);
     // The odometry chain goes on through the failed frame: every other frame has the pose of
@@ -566,6 +641,16 @@ fn a_failing_loop_closer_leaves_the_state_unchanged_and_the_run_goes_on() {
 
 #[test]
 fn a_failing_graph_backend_leaves_the_state_unchanged_and_the_run_goes_on() {
+    for thread in [LoopClosingThread::Caller, LoopClosingThread::Background] {
+        a_failing_graph_backend_in(thread);
+    }
+}
+
+fn a_failing_graph_backend_in(thread: LoopClosingThread) {
+    let loop_config = || SlamConfig {
+        loop_closing_thread: thread,
+        ..loop_config()
+    };
     let mut slam = SlamBuilder::new(loop_config())
         .odometry(drifting())
         .loop_closer(Box::new(oracle()))

@@ -224,6 +224,7 @@ fn a_run_held_at_the_first_pose_is_evaluated_unaligned() {
         odometry_stage_ms: Vec::new(),
         place_ms: Vec::new(),
         graph_ms: Vec::new(),
+        frame_ms: Vec::new(),
     };
     let ev = evaluate_run(&result).unwrap().unwrap();
     assert_eq!(ev.alignment, flowloop::eval::Alignment::None);

@@ -332,6 +332,7 @@ pub fn run(a: Args) -> Result<()> {
         None => None,
     };
     let mut slam = builder.build()?;
+    let loop_closing_thread = slam.config().loop_closing_thread;
     let stop = stop_on_signals()?;
     let bar = ProgressBar::new(total.unwrap_or(0) as u64);
     bar.set_style(
@@ -363,6 +364,12 @@ pub fn run(a: Args) -> Result<()> {
                 break;
             }
         }
+    }
+    // The last keyframe's loop closing, which runs in the background.
+    if let Err(e) = slam.flush()
+        && failure.is_none()
+    {
+        failure = Some(e.into());
     }
     if signal == 0 {
         signal = stop.load(Ordering::Relaxed);
@@ -442,6 +449,7 @@ pub fn run(a: Args) -> Result<()> {
         for (key, v) in [
             ("place_ms_per_keyframe", &result.place_ms),
             ("graph_ms_per_optimization", &result.graph_ms),
+            ("pipeline_ms_per_frame", &result.frame_ms),
         ] {
             if let Some((median, max)) = median_max(v) {
                 j[key] = serde_json::json!({"count": v.len(), "median": median, "max": max});
@@ -496,6 +504,16 @@ pub fn run(a: Args) -> Result<()> {
             println!(
                 "pose graph, ms per optimisation ({}): median {median:.1}, max {max:.1}",
                 result.graph_ms.len()
+            );
+        }
+        if let Some((median, max)) = median_max(&result.frame_ms) {
+            println!(
+                "pipeline latency, ms per frame (Slam::process, loop closing {}): median \
+                 {median:.1}, max {max:.1}",
+                match loop_closing_thread {
+                    flowloop::pipeline::LoopClosingThread::Background => "in the background",
+                    flowloop::pipeline::LoopClosingThread::Caller => "inline",
+                }
             );
         }
         if result.odometry_lost + result.odometry_held > 0 {

@@ -174,4 +174,7 @@ pub struct SlamConfig {
     pub loop_closure: LoopClosureKind,
     /// Retrieval and verification parameters of the loop closer.
     pub loop_closer: LoopCloserParams,
+    /// Where a keyframe's loop closing runs: `"background"` (the default: on a thread of its
+    /// own beside the odometry, the same result) or `"caller"`.
+    pub loop_closing_thread: super::LoopClosingThread,
 }

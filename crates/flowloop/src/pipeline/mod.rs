@@ -16,11 +16,13 @@
 //! `Slam` is `Send`, holds no global state and knows nothing of visualisation: [`Observer`]s
 //! receive every [`FrameOutput`].
 
+mod closing;
 mod config;
 mod graph;
 mod observer;
 
 pub use crate::pose_graph::EdgeKind;
+pub use closing::LoopClosingThread;
 pub use config::{ConfigError, KeyframePolicy, LoopClosureKind, OdometryKind, SlamConfig};
 pub use graph::Sim3GraphBackend;
 pub use observer::{Observer, StageTimings};
@@ -46,6 +48,9 @@ pub enum PipelineError {
     /// The pose graph could not be optimised.
     #[error("pose graph: {0}")]
     Graph(#[source] GraphError),
+    /// The background loop-closing thread stopped.
+    #[error("loop closing: {0}")]
+    Closing(String),
     /// Frames must arrive with increasing indices.
     #[error("frame {got} arrived after frame {last}")]
     OutOfOrder {
@@ -152,9 +157,15 @@ pub struct FrameOutput {
     pub ground_truth: Option<Se3>,
     /// True if the frame became a keyframe.
     pub is_keyframe: bool,
-    /// Loop closures accepted at this frame.
+    /// Frame index of the keyframe whose loop closing finished at this frame: this keyframe
+    /// when the loop closer runs on the caller's thread ([`LoopClosingThread::Caller`]), the
+    /// previous keyframe in the background mode (its result is applied when the next keyframe
+    /// arrives); `None` on other frames.
+    pub closed_keyframe: Option<usize>,
+    /// Loop closures accepted for [`Self::closed_keyframe`] (their `query`).
     pub loop_closures: Vec<LoopClosure>,
-    /// Retrieval candidates of this keyframe that verification rejected, with the reasons.
+    /// Retrieval candidates of [`Self::closed_keyframe`] that verification rejected, with the
+    /// reasons.
     pub rejected_candidates: Vec<RejectedCandidate>,
     /// True if the pose graph was re-optimised at this frame (earlier poses changed).
     pub graph_updated: bool,
@@ -225,6 +236,10 @@ pub struct SlamResult {
     pub place_ms: Vec<f64>,
     /// Wall time of each pose-graph optimisation, milliseconds, in order.
     pub graph_ms: Vec<f64>,
+    /// Wall time of [`Slam::process`] for each frame of the trajectory, milliseconds: the
+    /// caller's latency, which the loop closing adds to only on the caller's thread
+    /// ([`LoopClosingThread`]) or when the background job is not done by the next keyframe.
+    pub frame_ms: Vec<f64>,
 }
 
 impl SlamResult {
@@ -389,16 +404,18 @@ impl SlamBuilder {
             None => loop_closer_of(self.config.loop_closure, &self.config.loop_closer)?,
         };
         // Loops need a graph to act on: the Sim(3) keyframe graph unless one is supplied.
-        let graph = match (self.graph, &loop_closer) {
-            (Some(g), _) => Some(g),
-            (None, Some(_)) => Some(Box::new(Sim3GraphBackend::default()) as Box<dyn GraphBackend>),
-            (None, None) => None,
-        };
+        let graph = self
+            .graph
+            .unwrap_or_else(|| Box::new(Sim3GraphBackend::default()));
+        let closing = closing::Stage::new(loop_closer.map(|closer| closing::Closer {
+            closer,
+            graph: Some(graph),
+        }));
         Ok(Slam {
             config: self.config,
             odometry,
-            loop_closer,
-            graph,
+            closing,
+            checkpoint: Checkpoint::default(),
             observers: self.observers,
             frames: Vec::new(),
             keyframes: Vec::new(),
@@ -407,6 +424,7 @@ impl SlamBuilder {
             rejected_candidates: Vec::new(),
             place_ms: Vec::new(),
             graph_ms: Vec::new(),
+            frame_ms: Vec::new(),
             rejected: Vec::new(),
             parallax_since_keyframe: 0.0,
             reference: None,
@@ -418,8 +436,10 @@ impl SlamBuilder {
 pub struct Slam {
     config: SlamConfig,
     odometry: Box<dyn Odometry>,
-    loop_closer: Option<Box<dyn LoopCloser>>,
-    graph: Option<Box<dyn GraphBackend>>,
+    /// The loop closer and the graph optimiser, idle or closing a keyframe in the background.
+    closing: closing::Stage,
+    /// What [`Slam::process`] restores when a frame fails.
+    checkpoint: Checkpoint,
     observers: Vec<Box<dyn Observer>>,
     frames: Vec<FrameRecord>,
     keyframes: Vec<KeyframeRecord>,
@@ -430,11 +450,34 @@ pub struct Slam {
     place_ms: Vec<f64>,
     /// [`SlamResult::graph_ms`] so far.
     graph_ms: Vec<f64>,
+    /// [`SlamResult::frame_ms`] so far.
+    frame_ms: Vec<f64>,
     rejected: Vec<usize>,
     /// Parallax accumulated since the last keyframe, pixels.
     parallax_since_keyframe: f64,
     /// The odometry's current reference frame and its odometry pose.
     reference: Option<(usize, Se3)>,
+}
+
+/// The lengths of the pipeline's lists (and the parallax) before a frame, restored if it fails.
+#[derive(Clone, Copy, Debug, Default)]
+struct Checkpoint {
+    keyframes: usize,
+    edges: usize,
+    loops: usize,
+    rejected_candidates: usize,
+    parallax_since_keyframe: f64,
+}
+
+/// The loop-closing results a frame's output carries.
+#[derive(Default)]
+struct Applied {
+    keyframe: Option<usize>,
+    loops: Vec<LoopClosure>,
+    rejected: Vec<RejectedCandidate>,
+    graph_updated: bool,
+    place_ms: f64,
+    graph_ms: f64,
 }
 
 fn ms_since(t: Instant) -> f64 {
@@ -470,13 +513,15 @@ impl Slam {
 
     /// True if the pipeline has a loop closer.
     pub fn has_loop_closer(&self) -> bool {
-        self.loop_closer.is_some()
+        self.closing.is_on()
     }
 
     /// The loop closer's place descriptor of keyframe `id` (0-based keyframe number), if there is
-    /// a loop closer and it exposes descriptors ([`LoopCloser::descriptor`]).
+    /// a loop closer and it exposes descriptors ([`LoopCloser::descriptor`]). `None` while the
+    /// loop closer works in the background ([`LoopClosingThread::Background`]): the newest
+    /// keyframe's descriptor is there once its result is applied.
     pub fn keyframe_descriptor(&self, id: usize) -> Option<&[f32]> {
-        self.loop_closer.as_ref()?.descriptor(id)
+        self.closing.idle()?.closer.descriptor(id)
     }
 
     /// Edges (indices into the keyframe graph's edge list) the last optimisation rejected.
@@ -561,25 +606,91 @@ impl Slam {
     /// # Errors
     /// [`PipelineError`] if a stage fails or frames arrive out of order.
     pub fn process(&mut self, frame: &Frame) -> Result<FrameOutput> {
-        let checkpoint = (
-            self.keyframes.len(),
-            self.edges.len(),
-            self.loops.len(),
-            self.rejected_candidates.len(),
-            self.parallax_since_keyframe,
-        );
+        self.checkpoint = self.checkpoint_now();
         let result = self.process_inner(frame);
         if result.is_err() {
-            let (keyframes, edges, loops, rejected_candidates, parallax) = checkpoint;
-            self.keyframes.truncate(keyframes);
-            self.edges.truncate(edges);
-            self.loops.truncate(loops);
-            self.rejected_candidates.truncate(rejected_candidates);
-            self.parallax_since_keyframe = parallax;
+            let c = self.checkpoint;
+            self.keyframes.truncate(c.keyframes);
+            self.edges.truncate(c.edges);
+            self.loops.truncate(c.loops);
+            self.rejected_candidates.truncate(c.rejected_candidates);
+            self.parallax_since_keyframe = c.parallax_since_keyframe;
             // `self.reference` is deliberately kept: it mirrors the odometry backend, which has
             // already moved on to this frame.
         }
         result
+    }
+
+    fn checkpoint_now(&self) -> Checkpoint {
+        Checkpoint {
+            keyframes: self.keyframes.len(),
+            edges: self.edges.len(),
+            loops: self.loops.len(),
+            rejected_candidates: self.rejected_candidates.len(),
+            parallax_since_keyframe: self.parallax_since_keyframe,
+        }
+    }
+
+    /// Waits for the loop closing running in the background ([`LoopClosingThread::Background`])
+    /// and applies its result: its loops, the optimised keyframe poses, the observers'
+    /// [`Observer::on_loop_closing`]. [`Slam::finish`] calls it; call it first to see its error,
+    /// or to have the last keyframe's loops applied before reading the state.
+    ///
+    /// # Errors
+    /// [`PipelineError`] if the last keyframe's place recognition or the graph optimisation
+    /// failed, or the loop-closing thread panicked (the pipeline then has no loop closer).
+    pub fn flush(&mut self) -> Result<()> {
+        let mut applied = Applied::default();
+        if let Some(closed) = self.closing.join()? {
+            self.apply(closed, &mut applied);
+        }
+        Ok(())
+    }
+
+    /// Adds the result of a keyframe's loop closing to the graph (in keyframe order).
+    fn apply(&mut self, closed: closing::Closed, applied: &mut Applied) {
+        let closing::Closed {
+            keyframe,
+            loops,
+            loop_edges,
+            rejected,
+            place_ms,
+            optimized,
+        } = closed;
+        self.place_ms.push(place_ms);
+        applied.place_ms += place_ms;
+        self.rejected_candidates.extend(rejected.iter().cloned());
+        self.edges.extend(loop_edges);
+        self.loops.extend(loops.iter().cloned());
+        if let Some((poses, rejected_edges, ms)) = optimized {
+            // The snapshot has every keyframe: none is added while a job runs.
+            for (k, p) in self.keyframes.iter_mut().zip(poses) {
+                k.world_from_kf = p;
+            }
+            self.rejected = rejected_edges;
+            self.graph_ms.push(ms);
+            applied.graph_ms += ms;
+            applied.graph_updated = true;
+            let mut observers = std::mem::take(&mut self.observers);
+            for o in &mut observers {
+                o.on_graph_optimized(self);
+            }
+            self.observers = observers;
+        }
+        let mut observers = std::mem::take(&mut self.observers);
+        for o in &mut observers {
+            o.on_loop_closing(keyframe, &loops, &rejected, self);
+        }
+        self.observers = observers;
+        // Applied results belong to an earlier frame or were checked: a later failure of this
+        // frame keeps them.
+        self.checkpoint = Checkpoint {
+            parallax_since_keyframe: self.checkpoint.parallax_since_keyframe,
+            ..self.checkpoint_now()
+        };
+        applied.keyframe = Some(keyframe);
+        applied.loops.extend(loops);
+        applied.rejected.extend(rejected);
     }
 
     fn process_inner(&mut self, frame: &Frame) -> Result<FrameOutput> {
@@ -614,59 +725,37 @@ impl Slam {
         let make_keyframe = self.is_keyframe(&odom_pose, parallax_since, frame.timestamp);
         self.parallax_since_keyframe = if make_keyframe { 0.0 } else { parallax_since };
 
-        let mut loop_closures = Vec::new();
-        let mut rejected_candidates = Vec::new();
-        let mut graph_updated = false;
+        let mut applied = Applied::default();
         if make_keyframe {
-            self.add_keyframe(frame, odom_pose);
-            let kf_id = self.keyframes.len() - 1;
-            if let Some(lc) = self.loop_closer.as_mut() {
-                let t1 = Instant::now();
-                let info = KeyframeInfo {
-                    id: kf_id,
-                    frame_index: frame.index,
-                    timestamp: frame.timestamp,
-                    world_from_cam: sim3_times_se3(
-                        &self.keyframes[kf_id].world_from_kf,
-                        &Se3::identity(),
-                    ),
-                    local_scale: self.keyframes[kf_id].world_from_kf.scale,
-                };
-                loop_closures = lc.process_keyframe(&info, frame)?;
-                rejected_candidates = lc.take_rejected();
-                timings.place_ms = ms_since(t1);
-                self.place_ms.push(timings.place_ms);
+            // The previous keyframe's loop closing is applied before this keyframe joins the
+            // graph, so that the graph goes through the same states in both modes.
+            if let Some(closed) = self.closing.join()? {
+                self.apply(closed, &mut applied);
             }
-            // A loop to a frame that is not a keyframe of the graph (one a failed frame left
-            // in the closer's database) cannot become an edge, and is dropped.
-            loop_closures.retain(|l| {
-                self.keyframe_id(l.matched).is_some() && self.keyframe_id(l.query).is_some()
-            });
-            rejected_candidates.retain(|c| self.keyframe_id(c.matched).is_some());
-            self.rejected_candidates
-                .extend(rejected_candidates.iter().cloned());
-            if !loop_closures.is_empty() {
-                for l in &loop_closures {
-                    let (Some(from), Some(to)) =
-                        (self.keyframe_id(l.matched), self.keyframe_id(l.query))
-                    else {
-                        continue;
-                    };
-                    self.edges.push(GraphEdge {
-                        from,
-                        to,
-                        measurement: l.matched_from_query,
-                        information: l.information,
-                        kind: EdgeKind::Loop,
-                    });
+            self.add_keyframe(frame, odom_pose);
+            if self.closing.is_on() {
+                let kf_id = self.keyframes.len() - 1;
+                let world_from_kf = self.keyframes[kf_id].world_from_kf;
+                let job = closing::Job {
+                    info: KeyframeInfo {
+                        id: kf_id,
+                        frame_index: frame.index,
+                        timestamp: frame.timestamp,
+                        world_from_cam: sim3_times_se3(&world_from_kf, &Se3::identity()),
+                        local_scale: world_from_kf.scale,
+                    },
+                    frame: frame.clone(),
+                    keyframe_frames: self.keyframes.iter().map(|k| k.frame_index).collect(),
+                    poses: self.keyframes.iter().map(|k| k.world_from_kf).collect(),
+                    edges: self.edges.clone(),
+                };
+                if let Some(closed) = self.closing.start(job, self.config.loop_closing_thread)? {
+                    self.apply(closed, &mut applied);
                 }
-                self.loops.extend(loop_closures.iter().cloned());
-                let t2 = Instant::now();
-                graph_updated = self.optimize()?;
-                timings.graph_ms = ms_since(t2);
-                self.graph_ms.push(timings.graph_ms);
             }
         }
+        timings.place_ms = applied.place_ms;
+        timings.graph_ms = applied.graph_ms;
         let kf = self.keyframes.len() - 1;
         let kf_odom = self.keyframes[kf].odom_world_from_cam;
         self.frames.push(FrameRecord {
@@ -684,6 +773,7 @@ impl Slam {
                 .is_some_and(|e| e.scale == crate::odometry::ScaleSource::Predicted),
         });
         timings.total_ms = ms_since(t0);
+        self.frame_ms.push(timings.total_ms);
         let out = FrameOutput {
             index: frame.index,
             timestamp: frame.timestamp,
@@ -694,9 +784,10 @@ impl Slam {
             odometry_world_from_cam: odom_pose,
             ground_truth: frame.world_from_cam,
             is_keyframe: make_keyframe,
-            loop_closures,
-            rejected_candidates,
-            graph_updated,
+            closed_keyframe: applied.keyframe,
+            loop_closures: applied.loops,
+            rejected_candidates: applied.rejected,
+            graph_updated: applied.graph_updated,
             odometry: est,
             timings,
         };
@@ -706,12 +797,6 @@ impl Slam {
         }
         self.observers = observers;
         Ok(out)
-    }
-
-    fn keyframe_id(&self, frame_index: usize) -> Option<usize> {
-        self.keyframes
-            .iter()
-            .position(|k| k.frame_index == frame_index)
     }
 
     fn add_keyframe(&mut self, frame: &Frame, odom_pose: Se3) {
@@ -739,26 +824,6 @@ impl Slam {
         });
     }
 
-    fn optimize(&mut self) -> Result<bool> {
-        let Some(graph) = self.graph.as_mut() else {
-            return Ok(false);
-        };
-        let mut poses: Vec<Sim3> = self.keyframes.iter().map(|k| k.world_from_kf).collect();
-        let report = graph
-            .try_optimize(&mut poses, &self.edges)
-            .map_err(PipelineError::Graph)?;
-        for (k, p) in self.keyframes.iter_mut().zip(poses) {
-            k.world_from_kf = p;
-        }
-        self.rejected = report.rejected_edges;
-        let mut observers = std::mem::take(&mut self.observers);
-        for o in &mut observers {
-            o.on_graph_optimized(self);
-        }
-        self.observers = observers;
-        Ok(true)
-    }
-
     /// Keyframe poses `world_from_kf` (frame index, pose) as currently estimated.
     pub fn keyframe_poses(&self) -> Vec<(usize, Sim3)> {
         self.keyframes
@@ -767,8 +832,11 @@ impl Slam {
             .collect()
     }
 
-    /// Ends the run and returns everything it produced.
+    /// Ends the run and returns everything it produced, after the loop closing of the last
+    /// keyframe ([`Slam::flush`]; its error, if any, leaves that keyframe without loops).
     pub fn finish(mut self) -> SlamResult {
+        // The error is the caller's to see through `flush`; the result stands without it.
+        let _ = self.flush();
         let trajectory = self.trajectory();
         let mut odometry_trajectory = Trajectory::new();
         let mut gt = Trajectory::new();
@@ -796,6 +864,7 @@ impl Slam {
             odometry_stage_ms: self.odometry.stage_ms(),
             place_ms: std::mem::take(&mut self.place_ms),
             graph_ms: std::mem::take(&mut self.graph_ms),
+            frame_ms: std::mem::take(&mut self.frame_ms),
         };
         for o in &mut self.observers {
             o.on_finish(&result);

@@ -9,6 +9,7 @@ use crate::geometry::{PinholeIntrinsics, Se3, Sim3, Trajectory, Vec3};
 use crate::input::{Frame, FrameImage};
 use crate::odometry::OdometryEstimate;
 use crate::pipeline::{FrameOutput, GraphEdge, Observer, Slam, SlamResult};
+use crate::place_recognition::{LoopClosure, RejectedCandidate};
 use image::imageops::FilterType;
 use rerun::external::glam;
 use std::sync::{Arc, Mutex};
@@ -174,6 +175,14 @@ pub struct RerunObserver {
     /// entries).
     similarity: Vec<Vec<f32>>,
     descriptors_since_log: usize,
+    /// Keyframe number of the next descriptor to ask the pipeline for.
+    next_descriptor: usize,
+    /// Ground truth of the keyframes whose loop closing has not been logged yet (frame index,
+    /// `world_from_cam`).
+    keyframes_open: std::collections::VecDeque<(usize, Option<Se3>)>,
+    /// Loop-closing results received and not logged yet: they are logged at the next frame's
+    /// time, or at the end.
+    closed: Vec<(usize, Vec<LoopClosure>, Vec<RejectedCandidate>)>,
     keyframes_since_trajectory: usize,
     graph_changed: bool,
     /// The graph moved the estimate since the trajectories were last logged.
@@ -250,6 +259,9 @@ impl RerunObserver {
             descriptors: Vec::new(),
             similarity: Vec::new(),
             descriptors_since_log: 0,
+            next_descriptor: 0,
+            keyframes_open: std::collections::VecDeque::new(),
+            closed: Vec::new(),
             keyframes_since_trajectory: usize::MAX,
             graph_changed: false,
             estimate_moved: false,
@@ -810,15 +822,61 @@ impl RerunObserver {
         }
     }
 
-    /// Adds the keyframe `out` to the loop evaluation and logs the precision and recall so far
-    /// (once they are defined). A keyframe without ground truth is left out.
-    fn evaluate_loops(&mut self, out: &FrameOutput) {
-        let (Some(eval), Some(gt)) = (self.loop_eval.as_mut(), out.ground_truth) else {
+    /// Logs the loop-closing results received so far (see [`Observer::on_loop_closing`]): the
+    /// loops and rejected candidates in the event log, and the loop precision and recall of the
+    /// keyframes they close.
+    fn log_closed(&mut self) {
+        for (keyframe, loops, rejected) in std::mem::take(&mut self.closed) {
+            for l in &loops {
+                self.contents.loops = true;
+                self.scalar(paths::LOOP_SCORE, f64::from(l.score));
+                self.event(format!(
+                    "loop: frame {} matched {} (score {:.3}, {} inliers, scale {:.3})",
+                    l.query, l.matched, l.score, l.inliers, l.matched_from_query.scale
+                ));
+            }
+            if !rejected.is_empty() {
+                self.contents.rejections = true;
+                let why: Vec<String> = rejected.iter().map(ToString::to_string).collect();
+                self.log(
+                    paths::EVENTS,
+                    &rerun::TextLog::new(format!("candidates rejected: {}", why.join("; ")))
+                        .with_level(rerun::TextLogLevel::DEBUG),
+                );
+            }
+            // Keyframes before this one that got no result (a failed place recognition) are
+            // evaluated without loops.
+            while let Some(&(frame, gt)) = self.keyframes_open.front() {
+                if frame > keyframe {
+                    break;
+                }
+                self.keyframes_open.pop_front();
+                let (l, r) = if frame == keyframe {
+                    (loops.as_slice(), rejected.as_slice())
+                } else {
+                    (&[][..], &[][..])
+                };
+                self.evaluate_loops(frame, gt, l, r);
+            }
+        }
+    }
+
+    /// Adds keyframe `frame` (true pose `gt`) with its loops and rejected candidates to the loop
+    /// evaluation and logs the precision and recall so far (once they are defined). A keyframe
+    /// without ground truth is left out.
+    fn evaluate_loops(
+        &mut self,
+        frame: usize,
+        gt: Option<Se3>,
+        loops: &[LoopClosure],
+        rejected: &[RejectedCandidate],
+    ) {
+        let (Some(eval), Some(gt)) = (self.loop_eval.as_mut(), gt) else {
             return;
         };
-        let loops: Vec<usize> = out.loop_closures.iter().map(|l| l.matched).collect();
-        let rejected: Vec<usize> = out.rejected_candidates.iter().map(|c| c.matched).collect();
-        if let Err(e) = eval.push_keyframe(out.index, gt, &loops, &rejected) {
+        let loops: Vec<usize> = loops.iter().map(|l| l.matched).collect();
+        let rejected: Vec<usize> = rejected.iter().map(|c| c.matched).collect();
+        if let Err(e) = eval.push_keyframe(frame, gt, &loops, &rejected) {
             // A match to a keyframe that had no ground truth: the evaluation stops.
             self.event(format!("loop evaluation stopped: {e}"));
             self.loop_eval = None;
@@ -951,39 +1009,10 @@ impl Observer for RerunObserver {
             self.log_odometry(&self.odometry);
             self.log_keyframes(slam.keyframe_poses().into_iter().map(|(_, p)| p));
         }
-        if out.is_keyframe
-            && let Some(d) = slam
-                .keyframe_count()
-                .checked_sub(1)
-                .and_then(|id| slam.keyframe_descriptor(id))
-        {
-            self.contents.descriptors = true;
-            self.add_descriptor(d);
-        }
-        for l in &out.loop_closures {
-            self.contents.loops = true;
-            self.scalar(paths::LOOP_SCORE, f64::from(l.score));
-            self.event(format!(
-                "loop: frame {} matched {} (score {:.3}, {} inliers, scale {:.3})",
-                l.query, l.matched, l.score, l.inliers, l.matched_from_query.scale
-            ));
-        }
         if out.is_keyframe {
-            self.evaluate_loops(out);
+            self.keyframes_open.push_back((out.index, out.ground_truth));
         }
-        if !out.rejected_candidates.is_empty() {
-            self.contents.rejections = true;
-            let why: Vec<String> = out
-                .rejected_candidates
-                .iter()
-                .map(ToString::to_string)
-                .collect();
-            self.log(
-                paths::EVENTS,
-                &rerun::TextLog::new(format!("candidates rejected: {}", why.join("; ")))
-                    .with_level(rerun::TextLogLevel::DEBUG),
-            );
-        }
+        self.log_closed();
         if !out.loop_closures.is_empty() || graph_changed {
             let (frames, poses): (Vec<usize>, Vec<Sim3>) =
                 slam.keyframe_poses().into_iter().unzip();
@@ -1010,11 +1039,30 @@ impl Observer for RerunObserver {
         self.graph_changed = true;
     }
 
+    fn on_loop_closing(
+        &mut self,
+        keyframe: usize,
+        loops: &[LoopClosure],
+        rejected: &[RejectedCandidate],
+        slam: &Slam,
+    ) {
+        // The loop closer is idle now: the descriptors of the keyframes it has described.
+        while let Some(d) = slam.keyframe_descriptor(self.next_descriptor) {
+            self.contents.descriptors = true;
+            self.add_descriptor(d);
+            self.next_descriptor += 1;
+        }
+        self.closed
+            .push((keyframe, loops.to_vec(), rejected.to_vec()));
+    }
+
     fn on_finish(&mut self, result: &SlamResult) {
-        self.flush_scalars();
         if let Some((index, timestamp)) = self.last_time {
             self.set_time(index, timestamp);
         }
+        // The last keyframe's loop closing, applied by `Slam::finish`.
+        self.log_closed();
+        self.flush_scalars();
         let odometry: Vec<Vec3> = result
             .odometry_trajectory
             .poses()
