@@ -1431,8 +1431,11 @@ mod synthetic_loop {
                 "{c}"
             );
         }
+        // Measured with 1,500 ORB keypoints (the default): 19 of 25 revisits closed, rotation
+        // error median 0.11 deg, max 1.07 deg (with 2,000: 21 of 25, median 0.12, max 0.74 deg).
         assert!(
-            LoopReport::max(&r.report.rotation_errors_deg) < 1.0,
+            LoopReport::median(&r.report.rotation_errors_deg) < 0.3
+                && LoopReport::max(&r.report.rotation_errors_deg) < 1.5,
             "{:?}",
             r.report
         );
@@ -1441,9 +1444,9 @@ mod synthetic_loop {
         assert!(LoopReport::median(&t_err) < 3.0, "{t_err:?}");
         // Measured: median 0.07 before the renderer's texture update, 0.10 after it.
         assert!(LoopReport::median(&scale_err) < 0.15, "{scale_err:?}");
-        // 2,000 ORB keypoints (56 B each) and the 2,048-d raw descriptor.
+        // 1,500 ORB keypoints (56 B each) and the 2,048-d raw descriptor.
         assert!(
-            r.memory_per_keyframe < 130_000.0,
+            r.memory_per_keyframe < 100_000.0,
             "{}",
             r.memory_per_keyframe
         );

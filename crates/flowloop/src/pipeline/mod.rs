@@ -13,6 +13,14 @@
 //! stored relative to its keyframe (`kf_from_cam`, rigid), so after an optimisation the corrected
 //! pose of a frame is `world_from_kf (Sim3) · kf_from_cam`, returned by [`Slam::trajectory`].
 //!
+//! # Threads
+//!
+//! A keyframe's loop closing (place recognition, verification and, after accepted loops, the
+//! graph optimisation) runs by default on a thread of its own while the odometry goes on with
+//! the next frames; its result is applied when the next keyframe arrives, before that keyframe
+//! joins the graph, so the run is the same as with the loop closing on the caller's thread
+//! ([`LoopClosingThread`], module `closing`). [`Slam::flush`] applies the last one.
+//!
 //! `Slam` is `Send`, holds no global state and knows nothing of visualisation: [`Observer`]s
 //! receive every [`FrameOutput`].
 

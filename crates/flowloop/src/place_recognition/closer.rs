@@ -4,9 +4,9 @@
 //!
 //! Per keyframe it keeps one global descriptor and the keyframe's ORB features with their
 //! local-map points ([`KeyframeFeatures`]); no image. Memory therefore grows with the number of
-//! keyframes only (about `4 d + 56 n_orb` bytes each: 120 KB with the raw 64 x 32 descriptor and
-//! the default 2,000 ORB keypoints, 250 MB for 2,000 keyframes; fewer keypoints trade recall for
-//! memory, see [`VerifyParams::orb_keypoints`]).
+//! keyframes only (about `4 d + 56 n_orb` bytes each: 92 KB with the raw 64 x 32 descriptor and
+//! the default 1,500 ORB keypoints, 185 MB for 2,000 keyframes; see
+//! [`VerifyParams::orb_keypoints`]).
 
 use super::database::{dot, l2_normalize};
 use super::topk::Match;

@@ -61,7 +61,12 @@ use rand::SeedableRng;
 #[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct VerifyParams {
-    /// ORB keypoints per keyframe.
+    /// ORB keypoints per keyframe. The default 1500 was measured on the README's two-lap demo
+    /// over the odometry's RANSAC seeds 0, 1, 2: loop-closed Sim(3) ATE 2.22, 2.74, 3.84 m, all
+    /// loops correct, recall 99 / 88 / 93 %; with 2000: 2.41, 4.79, 7.18 m, one false loop on
+    /// seed 1, recall 99 / 89 / 91 %, and 12 % more run time; with 1000 (seed 0): 4.13 m. On
+    /// the two-lap place test at 320x240 (`tests/place.rs`, `synthetic_loop`) 2000 closes a
+    /// little more: 21 of 25 revisits against 19.
     pub orb_keypoints: usize,
     /// ORB pyramid levels.
     pub orb_levels: usize,
@@ -73,8 +78,18 @@ pub struct VerifyParams {
     pub min_matches: usize,
     /// Sampson threshold of the 5-point RANSAC, pixels.
     pub essential_threshold_px: f64,
-    /// RANSAC iterations of the 5-point stage.
+    /// RANSAC iterations of the 5-point stage, at most. A pair runs fewer when its matches
+    /// leave few ways to reach the inliers it needs: with `M` matches and `n` needed inliers
+    /// ([`Self::min_inliers`], [`Self::min_inlier_fraction`]), a model with `n` inliers has an
+    /// inlier ratio of at least `w = n / M`, and `log(1 - c) / log(1 - w^5)` iterations draw an
+    /// all-inlier sample of it with probability `c` ([`Self::essential_confidence`]); after that
+    /// many a pair without one is rejected. A wrong candidate has barely the matches it needs
+    /// (on the two-lap demo 120-270 for about 150 needed inliers, w > 0.55), so it is decided
+    /// in 4-60 iterations instead of 500.
     pub essential_iterations: usize,
+    /// Probability that the 5-point RANSAC finds a model with the needed inliers when there is
+    /// one (the bound on [`Self::essential_iterations`]).
+    pub essential_confidence: f64,
     /// Fewest 5-point inliers.
     pub min_inliers: usize,
     /// Fewest 5-point inliers as a fraction of the smaller keypoint count of the pair. Measured
@@ -125,13 +140,14 @@ pub struct VerifyParams {
 impl Default for VerifyParams {
     fn default() -> Self {
         Self {
-            orb_keypoints: 2000,
+            orb_keypoints: 1500,
             orb_levels: 8,
             max_hamming: 64,
             ratio: 0.9,
             min_matches: 30,
             essential_threshold_px: 1.5,
             essential_iterations: 500,
+            essential_confidence: 0.999,
             min_inliers: 30,
             min_inlier_fraction: 0.08,
             reprojection_px: 4.0,
@@ -835,6 +851,26 @@ pub fn verify_pair(
     Ok(v)
 }
 
+/// RANSAC iterations that draw at least one all-inlier 5-point sample with probability
+/// `confidence` when the inlier ratio is `w` (at least 10; `usize::MAX` when `w` or `confidence`
+/// give no bound).
+fn ransac_iterations_for(w: f64, confidence: f64) -> usize {
+    const MIN: usize = 10;
+    if !(w > 0.0 && confidence > 0.0 && confidence < 1.0) {
+        return usize::MAX;
+    }
+    let all_inliers = w.min(1.0).powi(5);
+    if all_inliers >= 1.0 {
+        return MIN;
+    }
+    let n = (1.0 - confidence).ln() / (1.0 - all_inliers).ln();
+    if n.is_finite() {
+        (n.ceil() as usize).max(MIN)
+    } else {
+        usize::MAX
+    }
+}
+
 /// [`verify_pair`] without the cap on the scale information.
 fn verify_pair_uncapped(
     q: &KeyframeFeatures,
@@ -858,6 +894,16 @@ fn verify_pair_uncapped(
     let enough_inliers = |n: usize| {
         n >= params.min_inliers && n as f64 / smaller as f64 >= params.min_inlier_fraction
     };
+    // The fewest inliers a model needs, hence the fewest RANSAC draws that find one when it
+    // exists (see `VerifyParams::essential_iterations`).
+    let needed_inliers = params
+        .min_inliers
+        .max((params.min_inlier_fraction * smaller as f64).ceil() as usize);
+    let iterations = ransac_iterations_for(
+        needed_inliers as f64 / matches.len().max(1) as f64,
+        params.essential_confidence,
+    )
+    .min(params.essential_iterations);
     let two_view = if !enough_inliers(matches.len()) {
         Err(format!(
             "{} matches, fewer than the inliers needed ({} and {:.3} of the keypoints)",
@@ -881,7 +927,7 @@ fn verify_pair_uncapped(
             &q.intrinsics,
             &TwoViewParams {
                 threshold_px: params.essential_threshold_px,
-                max_iterations: params.essential_iterations,
+                max_iterations: iterations,
                 min_inliers: params.min_inliers,
                 seed,
             },
@@ -1152,6 +1198,23 @@ mod tests {
 
     /// The one-pass matcher returns kornia's two-pass matches exactly, ties and edge sizes
     /// included.
+    #[test]
+    fn ransac_iterations_follow_the_all_inlier_sample_probability() {
+        // log(1 - 0.999) / log(1 - 0.5^5) = 217.6.
+        assert_eq!(ransac_iterations_for(0.5, 0.999), 218);
+        // The check: 218 draws miss an all-inlier sample with probability <= 0.001.
+        assert!((1.0f64 - 0.5f64.powi(5)).powi(218) <= 1e-3);
+        assert!((1.0f64 - 0.5f64.powi(5)).powi(217) > 1e-3);
+        // A candidate whose matches must nearly all be inliers is decided at once.
+        assert_eq!(ransac_iterations_for(0.89, 0.999), 10);
+        assert_eq!(ransac_iterations_for(1.5, 0.999), 10);
+        // A low needed ratio leaves the cap in charge; no bound without a ratio or confidence.
+        assert!(ransac_iterations_for(0.1, 0.999) > 500_000);
+        assert_eq!(ransac_iterations_for(0.0, 0.999), usize::MAX);
+        assert_eq!(ransac_iterations_for(0.5, 1.0), usize::MAX);
+        assert_eq!(ransac_iterations_for(f64::NAN, 0.999), usize::MAX);
+    }
+
     #[test]
     fn mutual_matches_are_kornias_matches() {
         let base = descriptors(500, &[], 1);
