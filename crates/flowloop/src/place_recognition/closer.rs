@@ -87,6 +87,22 @@ pub struct CloserStats {
     pub rejected_rotation: usize,
 }
 
+/// Wall time of the stages of one [`LoopCloser::process_keyframe`] call, milliseconds
+/// ([`DescriptorLoopCloser::last_timings`]).
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct CloserTimings {
+    /// The global descriptor of the image.
+    pub describe_ms: f64,
+    /// ORB extraction and the triangulation with the previous keyframe.
+    pub features_ms: f64,
+    /// Retrieval from the database and the nearby candidates.
+    pub retrieval_ms: f64,
+    /// Verification of the candidates.
+    pub verification_ms: f64,
+    /// Candidates verified.
+    pub verified: usize,
+}
+
 /// Retrieval + verification loop closer (see the [module docs](self)).
 pub struct DescriptorLoopCloser {
     describer: Box<dyn Describer>,
@@ -101,6 +117,8 @@ pub struct DescriptorLoopCloser {
     stats: CloserStats,
     /// Candidates the last keyframe rejected.
     rejected: Vec<RejectedCandidate>,
+    /// Stage times of the last keyframe.
+    timings: CloserTimings,
     name: &'static str,
 }
 
@@ -146,6 +164,7 @@ impl DescriptorLoopCloser {
             path: Vec::new(),
             stats: CloserStats::default(),
             rejected: Vec::new(),
+            timings: CloserTimings::default(),
             name,
         }
     }
@@ -153,6 +172,49 @@ impl DescriptorLoopCloser {
     /// What the closer did so far.
     pub fn stats(&self) -> &CloserStats {
         &self.stats
+    }
+
+    /// Stage times of the last [`LoopCloser::process_keyframe`] call.
+    pub fn last_timings(&self) -> CloserTimings {
+        self.timings
+    }
+
+    /// Adds a keyframe whose descriptor and features are known already (a map of an earlier
+    /// session, or the copies a benchmark fills a large database with), without an image and
+    /// without verifying candidates for it; later keyframes can close loops to it. The
+    /// features take `keyframe`'s frame index.
+    ///
+    /// # Errors
+    /// [`PlaceError`] if the descriptor has the wrong dimension or is not finite.
+    pub fn insert(
+        &mut self,
+        keyframe: &KeyframeInfo,
+        descriptor: &[f32],
+        mut features: KeyframeFeatures,
+    ) -> Result<(), PlaceError> {
+        let position = keyframe.world_from_cam.translation;
+        let path = self.path_to(position);
+        self.database.add(
+            descriptor,
+            EntryMeta {
+                label: keyframe.frame_index as u64,
+                timestamp: keyframe.timestamp,
+                position: Some(position.into()),
+            },
+        )?;
+        features.frame_index = keyframe.frame_index;
+        self.features.push(features);
+        self.poses.push(keyframe.world_from_kf());
+        self.path.push(path);
+        Ok(())
+    }
+
+    /// The path length from the first keyframe to a new one at `position`.
+    fn path_to(&self, position: Vec3) -> f64 {
+        match self.poses.last() {
+            Some(prev) => self.path[self.path.len() - 1] + (position - prev.translation).norm(),
+            None => 0.0,
+        }
     }
 
     /// The descriptor database.
@@ -228,6 +290,14 @@ impl LoopCloser for DescriptorLoopCloser {
         keyframe: &KeyframeInfo,
         frame: &Frame,
     ) -> Result<Vec<LoopClosure>, PlaceError> {
+        let mut t = std::time::Instant::now();
+        let mut lap = || {
+            let now = std::time::Instant::now();
+            let ms = (now - t).as_secs_f64() * 1e3;
+            t = now;
+            ms
+        };
+        let mut timings = CloserTimings::default();
         let descriptor = self.describer.describe(&frame.image).map_err(|e| match e {
             PlaceError::BadFrame { message, .. } => PlaceError::BadFrame {
                 index: frame.index,
@@ -235,6 +305,7 @@ impl LoopCloser for DescriptorLoopCloser {
             },
             other => other,
         })?;
+        timings.describe_ms = lap();
         let gray = frame.image.to_gray();
         let mut feats =
             KeyframeFeatures::extract(frame.index, &gray, frame.intrinsics, &self.params.verify)?;
@@ -243,6 +314,7 @@ impl LoopCloser for DescriptorLoopCloser {
             let prev_from_self = prev_pose.inverse() * world_from_kf;
             feats.triangulate_with(prev, &prev_from_self, &self.params.verify);
         }
+        timings.features_ms = lap();
 
         let id = self.database.len();
         let p = &self.params;
@@ -265,12 +337,10 @@ impl LoopCloser for DescriptorLoopCloser {
             self.database.query(&descriptor, &opts)?
         };
         let position = keyframe.world_from_cam.translation;
-        let path = match self.poses.last() {
-            Some(prev) => self.path[self.path.len() - 1] + (position - prev.translation).norm(),
-            None => 0.0,
-        };
+        let path = self.path_to(position);
         let nearby = self.nearby(&descriptor, position, path, &opts, &candidates);
         candidates.extend(nearby);
+        timings.retrieval_ms = lap();
         // The candidates are verified a round of one per core at a time, and their results
         // taken in rank order: the same loops and rejections as one after the other.
         let pairs: Vec<(&Match, &KeyframeFeatures)> = candidates
@@ -318,6 +388,9 @@ impl LoopCloser for DescriptorLoopCloser {
                 }
             }
         }
+        timings.verification_ms = lap();
+        timings.verified = loops.len() + rejected.len();
+        self.timings = timings;
         self.database.add(
             &descriptor,
             EntryMeta {
@@ -348,7 +421,7 @@ impl LoopCloser for DescriptorLoopCloser {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::geometry::Quat;
+    use crate::geometry::{PinholeIntrinsics, Quat, Se3};
 
     /// Position after `s` units along a 10 x 10 square loop that starts at the origin.
     fn square(s: f64) -> Vec3 {
@@ -394,6 +467,45 @@ mod tests {
 
     fn ids(m: &[Match]) -> Vec<usize> {
         m.iter().map(|m| m.id).collect()
+    }
+
+    #[test]
+    fn inserted_keyframes_join_the_database_with_their_path_and_frame_index() {
+        let mut c = DescriptorLoopCloser::raw(LoopCloserParams::default());
+        let dim = c.database.dim();
+        let k = PinholeIntrinsics::new(100.0, 100.0, 32.0, 24.0, 64, 48).unwrap();
+        let features = KeyframeFeatures {
+            frame_index: 999,
+            intrinsics: k,
+            keypoints: vec![[1.0, 2.0]],
+            descriptors: vec![[7; 32]],
+            points: vec![None],
+        };
+        let at = |id: usize, x: f64| KeyframeInfo {
+            id,
+            frame_index: 10 * id,
+            timestamp: id as f64,
+            world_from_cam: Se3::new(Quat::identity(), Vec3::new(x, 0.0, 0.0)),
+            local_scale: 1.0,
+        };
+        for (id, x) in [(0, 0.0), (1, 3.0), (2, -1.0)] {
+            let d: Vec<f32> = (0..dim).map(|j| (j + id) as f32).collect();
+            c.insert(&at(id, x), &d, features.clone()).unwrap();
+        }
+        assert_eq!(c.database.len(), 3);
+        assert_eq!(c.path, vec![0.0, 3.0, 7.0]);
+        assert_eq!(c.features(2).map(|f| f.frame_index), Some(20));
+        assert_eq!(
+            c.features(2).map(|f| f.descriptors.clone()),
+            Some(vec![[7; 32]])
+        );
+        // A descriptor of the wrong size is refused and leaves the closer as it was.
+        assert!(c.insert(&at(3, 5.0), &[1.0, 2.0], features).is_err());
+        assert_eq!(
+            (c.database.len(), c.features.len(), c.poses.len()),
+            (3, 3, 3)
+        );
+        assert_eq!(c.path.len(), 3);
     }
 
     #[test]

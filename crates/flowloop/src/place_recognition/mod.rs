@@ -15,7 +15,7 @@ mod raw;
 mod topk;
 mod verify;
 
-pub use closer::{CloserStats, DescriptorLoopCloser, LoopCloserParams};
+pub use closer::{CloserStats, CloserTimings, DescriptorLoopCloser, LoopCloserParams};
 pub use raw::{RawDescriptor, thumbnail};
 pub use verify::{KeyframeFeatures, Rejection, Verified, VerifyParams, verify_pair};
 
