@@ -27,7 +27,8 @@ use std::time::Instant;
 #[serde(rename_all = "lowercase")]
 pub enum LoopClosingThread {
     /// On a thread of its own while the odometry goes on; the result is applied when the next
-    /// keyframe arrives (see the [module docs](self): the run's result is the same as inline).
+    /// keyframe arrives (see [the pipeline docs](crate::pipeline#threads): the run is the same
+    /// as inline).
     #[default]
     Background,
     /// Inside [`super::Slam::process`] of the keyframe, which returns after it.
