@@ -52,13 +52,14 @@ fn main() -> anyhow::Result<()> {
         first.push((i, f.timestamp, seq.poses()[i]));
     }
     let per_lap = first.len();
-    // Earlier "laps": copies of lap 1, older in time and frame index than everything above.
+    // Earlier "laps": copies of lap 1, older in time and frame index; then lap 1 itself
+    // (`c == copies`), at its own time, the revisits' right matches.
     let mut big = DescriptorLoopCloser::student(None, LoopCloserParams::default())?;
     let copies = n.saturating_sub(per_lap).div_ceil(per_lap.max(1));
     let period = (2 * lap) as f64 / 10.0 + 1000.0;
-    for c in 0..copies {
+    for c in 0..=copies {
         for (id, &(i, ts, pose)) in first.iter().enumerate() {
-            if big.database().len() + per_lap >= n.max(per_lap) {
+            if c < copies && big.database().len() + per_lap >= n.max(per_lap) {
                 break;
             }
             let d = closer.database().descriptor(id).map(<[f32]>::to_vec);
@@ -66,23 +67,11 @@ fn main() -> anyhow::Result<()> {
                 continue;
             };
             let t = ts - (copies - c) as f64 * period;
-            let frame_index = c * lap + i;
-            let kf = info(big.database().len(), frame_index, t, pose);
+            let kf = info(big.database().len(), c * lap + i, t, pose);
             big.insert(&kf, &d, features)?;
         }
     }
-    // Lap 1 itself, last, at its own time: the revisits' right matches.
     let offset = copies * lap;
-    for (id, &(i, ts, pose)) in first.iter().enumerate() {
-        let d = closer.database().descriptor(id).map(<[f32]>::to_vec);
-        if let (Some(d), Some(features)) = (d, closer.features(id).cloned()) {
-            big.insert(
-                &info(big.database().len(), offset + i, ts, pose),
-                &d,
-                features,
-            )?;
-        }
-    }
     eprintln!(
         "database: {} keyframes ({} of lap 1, {copies} copies), built in {:.1} s",
         big.database().len(),

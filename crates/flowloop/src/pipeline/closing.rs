@@ -38,7 +38,7 @@ pub enum LoopClosingThread {
 /// The loop closer and the pose-graph optimiser, which a job borrows and gives back.
 pub(super) struct Closer {
     pub(super) closer: Box<dyn LoopCloser>,
-    pub(super) graph: Option<Box<dyn GraphBackend>>,
+    pub(super) graph: Box<dyn GraphBackend>,
 }
 
 /// What the job of one keyframe reads: the keyframe and a snapshot of the graph.
@@ -102,16 +102,16 @@ impl Closer {
                 })
             })
             .collect();
-        let optimized = match self.graph.as_mut() {
-            Some(graph) if !loop_edges.is_empty() => {
-                edges.extend(loop_edges.iter().cloned());
-                let t2 = Instant::now();
-                let report = graph
-                    .try_optimize(&mut poses, &edges)
-                    .map_err(PipelineError::Graph)?;
-                Some((poses, report.rejected_edges, ms_since(t2)))
-            }
-            _ => None,
+        let optimized = if loop_edges.is_empty() {
+            None
+        } else {
+            edges.extend(loop_edges.iter().cloned());
+            let t2 = Instant::now();
+            let report = self
+                .graph
+                .try_optimize(&mut poses, &edges)
+                .map_err(PipelineError::Graph)?;
+            Some((poses, report.rejected_edges, ms_since(t2)))
         };
         Ok(Closed {
             keyframe: info.frame_index,
@@ -216,29 +216,27 @@ impl Stage {
     /// this thread, whose result is then returned at once. When the thread cannot be started
     /// the job runs here.
     pub(super) fn start(&mut self, job: Job, thread: LoopClosingThread) -> Result<Option<Closed>> {
-        let State::Idle(mut closer) = std::mem::replace(&mut self.state, State::Off) else {
+        let State::Idle(closer) = std::mem::replace(&mut self.state, State::Off) else {
+            return Ok(None);
+        };
+        if thread == LoopClosingThread::Background && self.worker.is_none() {
+            self.worker = Worker::spawn().ok();
+        }
+        // The job comes back when it must run here: inline, or without a thread to take it.
+        let back = match (&self.worker, thread) {
+            (Some(w), LoopClosingThread::Background) => match w.jobs.send((closer, job)) {
+                Ok(()) => None,
+                Err(std::sync::mpsc::SendError(back)) => Some(back),
+            },
+            _ => Some((closer, job)),
+        };
+        let Some((mut closer, job)) = back else {
+            self.state = State::Running;
             return Ok(None);
         };
         if thread == LoopClosingThread::Background {
-            if self.worker.is_none() {
-                self.worker = Worker::spawn().ok();
-            }
-            if let Some(w) = &self.worker {
-                match w.jobs.send((closer, job)) {
-                    Ok(()) => {
-                        self.state = State::Running;
-                        return Ok(None);
-                    }
-                    // The thread is gone: run the job here.
-                    Err(std::sync::mpsc::SendError((c, j))) => {
-                        self.worker = None;
-                        let mut c = c;
-                        let result = c.run(j);
-                        self.state = State::Idle(c);
-                        return result.map(Some);
-                    }
-                }
-            }
+            // The thread is gone (or never started).
+            self.worker = None;
         }
         let result = closer.run(job);
         self.state = State::Idle(closer);

@@ -415,10 +415,8 @@ impl SlamBuilder {
         let graph = self
             .graph
             .unwrap_or_else(|| Box::new(Sim3GraphBackend::default()));
-        let closing = closing::Stage::new(loop_closer.map(|closer| closing::Closer {
-            closer,
-            graph: Some(graph),
-        }));
+        let closing =
+            closing::Stage::new(loop_closer.map(|closer| closing::Closer { closer, graph }));
         Ok(Slam {
             config: self.config,
             odometry,
@@ -655,6 +653,15 @@ impl Slam {
         Ok(())
     }
 
+    /// Calls `f` on every observer with the pipeline's current state.
+    fn notify(&mut self, mut f: impl FnMut(&mut dyn Observer, &Slam)) {
+        let mut observers = std::mem::take(&mut self.observers);
+        for o in &mut observers {
+            f(o.as_mut(), self);
+        }
+        self.observers = observers;
+    }
+
     /// Adds the result of a keyframe's loop closing to the graph (in keyframe order).
     fn apply(&mut self, closed: closing::Closed, applied: &mut Applied) {
         let closing::Closed {
@@ -679,17 +686,9 @@ impl Slam {
             self.graph_ms.push(ms);
             applied.graph_ms += ms;
             applied.graph_updated = true;
-            let mut observers = std::mem::take(&mut self.observers);
-            for o in &mut observers {
-                o.on_graph_optimized(self);
-            }
-            self.observers = observers;
+            self.notify(|o, slam| o.on_graph_optimized(slam));
         }
-        let mut observers = std::mem::take(&mut self.observers);
-        for o in &mut observers {
-            o.on_loop_closing(keyframe, &loops, &rejected, self);
-        }
-        self.observers = observers;
+        self.notify(|o, slam| o.on_loop_closing(keyframe, &loops, &rejected, slam));
         // Applied results belong to an earlier frame or were checked: a later failure of this
         // frame keeps them.
         self.checkpoint = Checkpoint {
@@ -799,11 +798,7 @@ impl Slam {
             odometry: est,
             timings,
         };
-        let mut observers = std::mem::take(&mut self.observers);
-        for o in &mut observers {
-            o.on_frame(frame, &out, self);
-        }
-        self.observers = observers;
+        self.notify(|o, slam| o.on_frame(frame, &out, slam));
         Ok(out)
     }
 

@@ -192,17 +192,28 @@ impl DescriptorLoopCloser {
         descriptor: &[f32],
         mut features: KeyframeFeatures,
     ) -> Result<(), PlaceError> {
-        let position = keyframe.world_from_cam.translation;
-        let path = self.path_to(position);
+        features.frame_index = keyframe.frame_index;
+        let path = self.path_to(keyframe.world_from_cam.translation);
+        self.store(keyframe, descriptor, features, path)
+    }
+
+    /// Adds keyframe `keyframe` (its features' frame index) with its descriptor, features and
+    /// path length to the database; nothing is added if the descriptor is refused.
+    fn store(
+        &mut self,
+        keyframe: &KeyframeInfo,
+        descriptor: &[f32],
+        features: KeyframeFeatures,
+        path: f64,
+    ) -> Result<(), PlaceError> {
         self.database.add(
             descriptor,
             EntryMeta {
-                label: keyframe.frame_index as u64,
+                label: features.frame_index as u64,
                 timestamp: keyframe.timestamp,
-                position: Some(position.into()),
+                position: Some(keyframe.world_from_cam.translation.into()),
             },
         )?;
-        features.frame_index = keyframe.frame_index;
         self.features.push(features);
         self.poses.push(keyframe.world_from_kf());
         self.path.push(path);
@@ -391,17 +402,7 @@ impl LoopCloser for DescriptorLoopCloser {
         timings.verification_ms = lap();
         timings.verified = loops.len() + rejected.len();
         self.timings = timings;
-        self.database.add(
-            &descriptor,
-            EntryMeta {
-                label: frame.index as u64,
-                timestamp: keyframe.timestamp,
-                position: Some(keyframe.world_from_cam.translation.into()),
-            },
-        )?;
-        self.features.push(feats);
-        self.poses.push(world_from_kf);
-        self.path.push(path);
+        self.store(keyframe, &descriptor, feats, path)?;
         self.stats.keyframes += 1;
         self.rejected = rejected;
         loops.sort_by_key(|l| (l.matched, l.query));
