@@ -7,6 +7,7 @@
 mod closer;
 mod database;
 mod eval;
+mod hamming;
 mod index;
 #[cfg(feature = "learned")]
 pub mod learned;

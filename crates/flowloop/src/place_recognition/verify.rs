@@ -49,6 +49,7 @@
 //! is informative, the translation and scale entries are `1e-6`.
 
 use super::PlaceError;
+use super::hamming;
 use crate::geometry::{Mat3, Mat7, PinholeIntrinsics, Quat, Se3, Sim3, Vec3};
 use crate::odometry::{TwoViewParams, relative_pose_5pt};
 use kornia_algebra::Vec3F64;
@@ -373,9 +374,10 @@ impl KeyframeFeatures {
 /// Mutual nearest-neighbour matching of ORB descriptors `a` against `b` with a distance cap and
 /// Lowe's ratio test: the matches of kornia's `match_descriptors(a, b, Some(max_hamming), true,
 /// Some(ratio))`, in the same order and with the same ties (first minimum), in one pass over
-/// the distance matrix instead of kornia's two (a forward and a cross-check pass, 40 % of a
-/// KITTI run with loop closing). Row blocks run in parallel; each keeps the best row of every
-/// column, merged in row order.
+/// the distance matrix instead of kornia's two (a forward and a cross-check pass), one
+/// [`hamming::scan_row`] per row. Row blocks run in parallel; each keeps the best row of every
+/// column, merged in row order. Descriptors past the first `2^23` of `a` or `b` are not
+/// matched (no keyframe holds that many).
 fn mutual_matches(
     a: &[[u8; 32]],
     b: &[[u8; 32]],
@@ -384,60 +386,53 @@ fn mutual_matches(
 ) -> Vec<(usize, usize)> {
     use rayon::prelude::*;
     const ROWS: usize = 64;
+    let a = &a[..a.len().min(hamming::MAX_INDEX + 1)];
+    let b = &b[..b.len().min(hamming::MAX_INDEX + 1)];
     if a.is_empty() || b.is_empty() {
         return Vec::new();
     }
-    type Block = (Vec<(usize, u32, u32)>, Vec<(u32, usize)>);
+    // Per block: each row's best and second best, and each column's best row (packed).
+    type Block = (Vec<hamming::RowBest>, Vec<u32>);
     let blocks: Vec<Block> = a
         .par_chunks(ROWS)
         .enumerate()
         .map(|(c, rows)| {
-            // (distance, row) of each column's best row in this block.
-            let mut cols = vec![(u32::MAX, usize::MAX); b.len()];
-            let best: Vec<(usize, u32, u32)> = rows
+            let mut cols = vec![u32::MAX; b.len()];
+            let mut scratch = vec![0; b.len()];
+            let best = rows
                 .iter()
                 .enumerate()
-                .map(|(r, da)| {
-                    let i = c * ROWS + r;
-                    let (mut bj, mut bd, mut sd) = (0, u32::MAX, u32::MAX);
-                    for (j, (db, col)) in b.iter().zip(cols.iter_mut()).enumerate() {
-                        let d = hamming_distance(da, db);
-                        if d < bd {
-                            (sd, bd, bj) = (bd, d, j);
-                        } else if d < sd {
-                            sd = d;
-                        }
-                        if d < col.0 {
-                            *col = (d, i);
-                        }
-                    }
-                    (bj, bd, sd)
-                })
+                .map(|(r, da)| hamming::scan_row(da, c * ROWS + r, b, &mut cols, &mut scratch))
                 .collect();
             (best, cols)
         })
         .collect();
-    let mut col_best = vec![(u32::MAX, usize::MAX); b.len()];
+    // The packed minimum of the blocks' column bests is the first best row over all rows.
+    let mut col_best = vec![u32::MAX; b.len()];
     for (_, cols) in &blocks {
-        for (m, c) in col_best.iter_mut().zip(cols) {
-            if c.0 < m.0 {
-                *m = *c;
-            }
+        for (m, &c) in col_best.iter_mut().zip(cols) {
+            *m = (*m).min(c);
         }
     }
     blocks
         .iter()
         .flat_map(|(best, _)| best)
         .enumerate()
-        .filter(|&(i, &(j, d, second))| {
+        .filter_map(|(i, r)| {
+            let (j, d) = (
+                hamming::unpack_index(r.best),
+                hamming::unpack_distance(r.best),
+            );
+            let second = hamming::unpack_distance(r.second);
             let denom = if second == 0 {
                 f32::EPSILON
             } else {
                 second as f32
             };
-            d <= max_hamming && col_best[j].1 == i && (ratio >= 1.0 || (d as f32) / denom < ratio)
+            let mutual = hamming::unpack_index(col_best[j]) == i;
+            (d <= max_hamming && mutual && (ratio >= 1.0 || (d as f32) / denom < ratio))
+                .then_some((i, j))
         })
-        .map(|(i, &(j, _, _))| (i, j))
         .collect()
 }
 

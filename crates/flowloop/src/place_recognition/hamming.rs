@@ -1,0 +1,264 @@
+//! Brute-force nearest neighbours of 256-bit binary descriptors (ORB) by Hamming distance.
+//!
+//! The loop verification matches two keyframes' 1,500 ORB descriptors by brute force: 2.25
+//! million distances per candidate, each feeding a row's best and second best and a column's
+//! best. kornia's `hamming_distance` computes one pair per call and probes the CPU on every
+//! call, and the bookkeeping branches on every pair. Here a row is one call: four 64-bit XOR +
+//! `popcnt` per pair, and the minima are branch-free `min`s of packed `(distance, index)` words,
+//! which the compiler vectorises (AVX2 where the CPU has it, probed once per row). The result
+//! is the same, ties included (the first minimum wins).
+
+/// Bits of a packed word that hold the index: rows and columns beyond `2^23` are not
+/// representable (see [`scan_row`]).
+pub(crate) const INDEX_BITS: u32 = 23;
+
+/// Largest row or column index [`scan_row`] can pack.
+pub(crate) const MAX_INDEX: usize = (1 << INDEX_BITS) - 1;
+
+/// `(distance, index)` in one word, ordered by distance then index. A distance is at most 256
+/// (9 bits), so the word never reaches `u32::MAX`, which stands for "none".
+#[inline(always)]
+fn pack(distance: u32, index: u32) -> u32 {
+    (distance << INDEX_BITS) | index
+}
+
+/// The distance of a packed word, `u32::MAX` for "none".
+#[inline(always)]
+pub(crate) fn unpack_distance(w: u32) -> u32 {
+    if w == u32::MAX {
+        u32::MAX
+    } else {
+        w >> INDEX_BITS
+    }
+}
+
+/// The index of a packed word, `usize::MAX` for "none".
+#[inline(always)]
+pub(crate) fn unpack_index(w: u32) -> usize {
+    if w == u32::MAX {
+        usize::MAX
+    } else {
+        (w & MAX_INDEX as u32) as usize
+    }
+}
+
+/// The four little-endian 64-bit words of a descriptor.
+#[inline(always)]
+fn words(d: &[u8; 32]) -> [u64; 4] {
+    let w = |k: usize| {
+        let mut b = [0u8; 8];
+        b.copy_from_slice(&d[8 * k..8 * k + 8]);
+        u64::from_le_bytes(b)
+    };
+    [w(0), w(1), w(2), w(3)]
+}
+
+/// The best and second-best column of one row, packed (`u32::MAX`: none).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub(crate) struct RowBest {
+    /// `(distance, column)` of the nearest column.
+    pub best: u32,
+    /// `(distance, column)` of the nearest other column.
+    pub second: u32,
+}
+
+#[inline(always)]
+fn scan_row_portable(
+    a: &[u8; 32],
+    row: u32,
+    b: &[[u8; 32]],
+    cols: &mut [u32],
+    scratch: &mut [u32],
+) -> RowBest {
+    let a = words(a);
+    for (j, ((d, col), s)) in b
+        .iter()
+        .zip(cols.iter_mut())
+        .zip(scratch.iter_mut())
+        .enumerate()
+    {
+        let w = words(d);
+        let dist = (a[0] ^ w[0]).count_ones()
+            + (a[1] ^ w[1]).count_ones()
+            + (a[2] ^ w[2]).count_ones()
+            + (a[3] ^ w[3]).count_ones();
+        *s = pack(dist, j as u32);
+        *col = (*col).min(pack(dist, row));
+    }
+    let scratch = &scratch[..b.len()];
+    let best = scratch.iter().copied().fold(u32::MAX, u32::min);
+    let second = scratch
+        .iter()
+        .map(|&w| if w == best { u32::MAX } else { w })
+        .fold(u32::MAX, u32::min);
+    RowBest { best, second }
+}
+
+/// The portable scan compiled for AVX2 and `popcnt`.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,popcnt")]
+fn scan_row_avx2(
+    a: &[u8; 32],
+    row: u32,
+    b: &[[u8; 32]],
+    cols: &mut [u32],
+    scratch: &mut [u32],
+) -> RowBest {
+    scan_row_portable(a, row, b, cols, scratch)
+}
+
+/// Scans row `row` (descriptor `a`) against every descriptor of `b`: returns the row's best
+/// and second-best columns, and lowers each column's packed best `cols[j]` (start it at
+/// `u32::MAX`) to `(distance, row)` where this row is nearer, or as near with a smaller row
+/// index. `scratch` is working space. `cols` and `scratch` must hold at least `b.len()`
+/// entries; `row` and `b.len() - 1` must be at most [`MAX_INDEX`].
+pub(crate) fn scan_row(
+    a: &[u8; 32],
+    row: usize,
+    b: &[[u8; 32]],
+    cols: &mut [u32],
+    scratch: &mut [u32],
+) -> RowBest {
+    assert!(
+        cols.len() >= b.len() && scratch.len() >= b.len(),
+        "scan_row: cols or scratch shorter than b"
+    );
+    assert!(
+        row <= MAX_INDEX && b.len() <= MAX_INDEX + 1,
+        "scan_row: index beyond 2^23"
+    );
+    let row = row as u32;
+    #[cfg(target_arch = "x86_64")]
+    if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("popcnt")
+    {
+        #[allow(unsafe_code)]
+        // SAFETY: the CPU has both features that `scan_row_avx2` is compiled for.
+        return unsafe { scan_row_avx2(a, row, b, cols, scratch) };
+    }
+    scan_row_portable(a, row, b, cols, scratch)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use rand::{Rng, SeedableRng};
+
+    fn bytewise(a: &[u8; 32], b: &[u8; 32]) -> u32 {
+        a.iter().zip(b).map(|(x, y)| (x ^ y).count_ones()).sum()
+    }
+
+    /// Each row's (best column, best distance, second distance) and each column's (best
+    /// distance, best row).
+    type Naive = (Vec<(usize, u32, u32)>, Vec<(u32, usize)>);
+
+    /// The branchy reference: first minimum wins.
+    fn naive(a: &[[u8; 32]], b: &[[u8; 32]]) -> Naive {
+        let mut cols = vec![(u32::MAX, usize::MAX); b.len()];
+        let rows = a
+            .iter()
+            .enumerate()
+            .map(|(i, da)| {
+                let (mut bj, mut bd, mut sd) = (usize::MAX, u32::MAX, u32::MAX);
+                for (j, db) in b.iter().enumerate() {
+                    let d = bytewise(da, db);
+                    if d < bd {
+                        (sd, bd, bj) = (bd, d, j);
+                    } else if d < sd {
+                        sd = d;
+                    }
+                    if d < cols[j].0 {
+                        cols[j] = (d, i);
+                    }
+                }
+                (bj, bd, sd)
+            })
+            .collect();
+        (rows, cols)
+    }
+
+    #[test]
+    fn scan_row_gives_the_naive_minima_with_ties_on_every_path() {
+        let mut rng = rand::rngs::StdRng::seed_from_u64(3);
+        let mut desc = || {
+            let mut d = [0u8; 32];
+            rng.fill(&mut d[..]);
+            d
+        };
+        let a: Vec<[u8; 32]> = (0..40).map(|_| desc()).collect();
+        let mut b: Vec<[u8; 32]> = (0..257).map(|_| desc()).collect();
+        // Exact copies (distance 0, repeated: ties in rows and columns), a complement (256)
+        // and near copies one bit apart.
+        b[10] = a[3];
+        b[200] = a[3];
+        b[11] = a[5].map(|x| !x);
+        let mut near = a[7];
+        near[0] ^= 1;
+        b[12] = near;
+        b[13] = near;
+        let mut a = a;
+        a[30] = a[3];
+        let (want_rows, want_cols) = naive(&a, &b);
+        assert_eq!(
+            want_rows[3],
+            (10, 0, 0),
+            "tie in a row: first column, second at 0"
+        );
+        assert_eq!(want_cols[10], (0, 3), "tie in a column: first row");
+
+        type Scan = fn(&[u8; 32], u32, &[[u8; 32]], &mut [u32], &mut [u32]) -> RowBest;
+        let mut paths: Vec<(&str, Scan)> =
+            vec![("portable", |a, r, b, c, s| scan_row_portable(a, r, b, c, s))];
+        #[cfg(target_arch = "x86_64")]
+        if std::arch::is_x86_feature_detected!("avx2")
+            && std::arch::is_x86_feature_detected!("popcnt")
+        {
+            paths.push(("avx2", |a, r, b, c, s| {
+                #[allow(unsafe_code)]
+                // SAFETY: both features were detected just above.
+                unsafe {
+                    scan_row_avx2(a, r, b, c, s)
+                }
+            }));
+        }
+        paths.push(("dispatch", |a, r, b, c, s| scan_row(a, r as usize, b, c, s)));
+        for (name, scan) in paths {
+            let mut cols = vec![u32::MAX; b.len() + 1];
+            let mut scratch = vec![0; b.len()];
+            for (i, da) in a.iter().enumerate() {
+                let r = scan(da, i as u32, &b, &mut cols, &mut scratch);
+                let (bj, bd, sd) = want_rows[i];
+                assert_eq!(
+                    (unpack_index(r.best), unpack_distance(r.best)),
+                    (bj, bd),
+                    "{name}: row {i} best"
+                );
+                assert_eq!(unpack_distance(r.second), sd, "{name}: row {i} second");
+            }
+            for (j, &(d, i)) in want_cols.iter().enumerate() {
+                assert_eq!(
+                    (unpack_distance(cols[j]), unpack_index(cols[j])),
+                    (d, i),
+                    "{name}: column {j}"
+                );
+            }
+            assert_eq!(
+                cols[b.len()],
+                u32::MAX,
+                "{name}: past b.len() is left alone"
+            );
+        }
+    }
+
+    #[test]
+    fn one_column_has_no_second_best() {
+        let (a, b) = ([0u8; 32], [[255u8; 32]]);
+        let mut cols = [u32::MAX];
+        let r = scan_row(&a, 4, &b, &mut cols, &mut [0]);
+        assert_eq!((unpack_index(r.best), unpack_distance(r.best)), (0, 256));
+        assert_eq!(
+            (unpack_index(r.second), unpack_distance(r.second)),
+            (usize::MAX, u32::MAX)
+        );
+        assert_eq!((unpack_distance(cols[0]), unpack_index(cols[0])), (256, 4));
+    }
+}
