@@ -373,3 +373,79 @@ fn a_true_flow_prior_carries_the_tracks_through_large_displacements() {
     );
     assert!(flow_frames >= 35, "{flow_frames} frames on the flow tracks");
 }
+
+/// Across each stop of the `stopgo` route: the estimated scale (estimated over true path
+/// length) of the 10 frames after the car pulls away over that of the 10 frames before it
+/// brakes; and how far the estimated camera moves while it stands (frames `71 k + 48 ..= 71 k +
+/// 62`, the same image 15 times), as a fraction of the 10 frames before the stop.
+fn stop_and_go_scales(width: u32, height: u32, seed: u64, cfg: GeometricConfig) -> Vec<(f64, f64)> {
+    use flowloop_synth::{STOP_AND_GO_PERIOD, SynthConfig, SynthSequence, TrajectoryKind};
+    let stops = 2;
+    let seq = SynthSequence::new(&SynthConfig {
+        trajectory: TrajectoryKind::StopAndGo,
+        frames: stops * STOP_AND_GO_PERIOD + 11,
+        width,
+        height,
+        seed,
+        ..SynthConfig::default()
+    })
+    .unwrap();
+    let mut odo = GeometricOdometry::new(cfg);
+    let (gt, est) = chain(&mut odo, seq);
+    let length = |poses: &[Se3], a: usize| -> f64 {
+        (a..a + 10)
+            .map(|i| (poses[i + 1].translation - poses[i].translation).norm())
+            .sum()
+    };
+    let scale = |a: usize| length(&est, a) / length(&gt, a);
+    (0..stops)
+        .map(|k| {
+            let c = k * STOP_AND_GO_PERIOD;
+            let (before, after) = (c + 30, c + STOP_AND_GO_PERIOD);
+            let stand = (est[c + 62].translation - est[c + 48].translation).norm();
+            (scale(after) / scale(before), stand / length(&est, before))
+        })
+        .collect()
+}
+
+/// A car that brakes to a standstill, waits 15 frames and pulls away (the synthetic `stopgo`
+/// route, two stops): while it stands the pose holds (`standstill_px`), and the scale after
+/// the stop stays within a factor of 4 of the scale before it. Measured (release build):
+/// 320x240, route seed 0: scale ratios 1.00 and 0.33 (the chain loses most of its scale in the
+/// turn just before the second stop, frames 103-111, and holds it across the stop), standing
+/// drift 0; 640x480, seed 1: 1.00 and 0.94, drift 0. Before the standstill detection and the
+/// speed that predicted steps no longer update, the 640x480 run's carried-over speed
+/// compounded while the car stood, to steps of 2e14 m; with the speed fixed but
+/// `standstill_px = 0`, the pose creeps on at the last speed while standing (0.013 and 0.67
+/// of the 10 frames before each stop; ATE of the whole run 1.57 m against 0.32 m).
+#[test]
+fn a_standing_car_holds_its_pose_and_the_scale_survives_the_stops() {
+    for (w, h, seed) in [(320, 240, 0), (640, 480, 1)] {
+        let stops = stop_and_go_scales(w, h, seed, GeometricConfig::default());
+        eprintln!("stopgo {w}x{h} seed {seed}: (scale after / before, standing drift) {stops:.3?}");
+        for (k, &(ratio, drift)) in stops.iter().enumerate() {
+            assert!(
+                drift < 1e-3,
+                "{w}x{h} seed {seed}, stop {k}: the pose moved {drift} while standing"
+            );
+            assert!(
+                (0.25..4.0).contains(&ratio),
+                "{w}x{h} seed {seed}, stop {k}: scale x{ratio} across the stop"
+            );
+        }
+    }
+    let creeping = stop_and_go_scales(
+        640,
+        480,
+        1,
+        GeometricConfig {
+            standstill_px: 0.0,
+            ..GeometricConfig::default()
+        },
+    );
+    eprintln!("without the standstill detection: {creeping:.3?}");
+    assert!(
+        creeping.iter().any(|&(_, drift)| drift > 0.1),
+        "the test no longer sees a standing car creep without the detection: {creeping:?}"
+    );
+}

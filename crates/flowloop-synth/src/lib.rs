@@ -36,7 +36,8 @@ pub use render::{
 };
 pub use sequence::{SynthFrame, SynthSequence};
 pub use trajectory::{
-    FILLET_RADIUS, FRAME_RATE, HEADING_WINDOW, LOOP_CLOSURE_GAP, TrajectoryKind, trajectory_poses,
+    FILLET_RADIUS, FRAME_RATE, HEADING_WINDOW, LOOP_CLOSURE_GAP, STOP_AND_GO_PERIOD,
+    TrajectoryKind, stop_and_go_step, trajectory_poses,
 };
 pub use world::{
     BlockKind, CityLayout, Facade, FacadeStyle, Material, Object, RayHit, Rgb, Shape, World,

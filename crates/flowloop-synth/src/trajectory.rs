@@ -15,6 +15,7 @@
 //! | `figure8` | two blocks traversed CCW then CW, crossing at the centre | length / (frames − 1) | 1.6 m | as `loop` |
 //! | `drive` | random walk over intersections (no U-turns) | 1.0 m (10 m/s at 10 Hz) | 1.5 m | ±0.8° pitch, ±0.5° roll |
 //! | `fast` | random walk | 3.0 m (about 26 px median flow at 320 x 240) | 1.2–2.8 m | ±11° yaw, ±4° pitch, ±2° roll, ±1.2 m weave |
+//! | `stopgo` | random walk | `drive`'s 1.0 m, but every [`STOP_AND_GO_PERIOD`] frames it brakes to a standstill, stands and pulls away ([`stop_and_go_step`]) | 1.5 m | as `drive` |
 //!
 //! `loop` and `figure8` end where they started, offset sideways by the weave: the last frame is
 //! [`LOOP_CLOSURE_GAP`] metres beside the first, with the same heading.
@@ -48,11 +49,20 @@ pub enum TrajectoryKind {
     Fast,
     /// Forward, car-like driving with small pitch and roll.
     Drive,
+    /// `Drive` with stops: braking, standing still, pulling away (a monocular scale chain must
+    /// survive a standing car).
+    StopAndGo,
 }
 
 impl TrajectoryKind {
     /// All kinds, in CLI order.
-    pub const ALL: [Self; 4] = [Self::Loop, Self::Figure8, Self::Fast, Self::Drive];
+    pub const ALL: [Self; 5] = [
+        Self::Loop,
+        Self::Figure8,
+        Self::Fast,
+        Self::Drive,
+        Self::StopAndGo,
+    ];
 
     /// The lowercase name used on the command line and in `synth.json`.
     pub fn name(self) -> &'static str {
@@ -61,6 +71,7 @@ impl TrajectoryKind {
             Self::Figure8 => "figure8",
             Self::Fast => "fast",
             Self::Drive => "drive",
+            Self::StopAndGo => "stopgo",
         }
     }
 }
@@ -79,10 +90,31 @@ impl std::str::FromStr for TrajectoryKind {
             .into_iter()
             .find(|k| k.name() == l || (l == "figure-8" && *k == Self::Figure8))
             .ok_or_else(|| {
+                let names: Vec<&str> = Self::ALL.iter().map(|k| k.name()).collect();
                 SynthError::InvalidConfig(format!(
-                    "unknown trajectory '{s}' (loop, figure8, fast, drive)"
+                    "unknown trajectory '{s}' ({})",
+                    names.join(", ")
                 ))
             })
+    }
+}
+
+/// Frames of one cycle of the `stopgo` trajectory: 40 cruising at 1 m per frame, 8 braking, 15
+/// standing still, 8 pulling away.
+pub const STOP_AND_GO_PERIOD: usize = 71;
+
+/// Metres that the `stopgo` camera covers from frame `i` to frame `i + 1`: 1.0 while cruising,
+/// falling linearly to 0 while braking, 0 while standing, rising back while pulling away (see
+/// [`STOP_AND_GO_PERIOD`]). Frames that stand still render the same image.
+pub fn stop_and_go_step(i: usize) -> f64 {
+    const CRUISE: usize = 40;
+    const RAMP: usize = 8;
+    const STAND: usize = 15;
+    match i % STOP_AND_GO_PERIOD {
+        p if p < CRUISE => 1.0,
+        p if p < CRUISE + RAMP => 1.0 - ((p - CRUISE) as f64 + 0.5) / RAMP as f64,
+        p if p < CRUISE + RAMP + STAND => 0.0,
+        p => ((p - CRUISE - RAMP - STAND) as f64 + 0.5) / RAMP as f64,
     }
 }
 
@@ -397,11 +429,23 @@ pub fn trajectory_poses(
                 })
                 .collect())
         }
-        TrajectoryKind::Drive | TrajectoryKind::Fast => {
+        TrajectoryKind::Drive | TrajectoryKind::Fast | TrajectoryKind::StopAndGo => {
             let fast = kind == TrajectoryKind::Fast;
-            let step = if fast { 3.0 } else { 1.0 };
+            // Arc length of each frame.
+            let arc: Vec<f64> = match kind {
+                TrajectoryKind::StopAndGo => std::iter::once(0.0)
+                    .chain((0..n - 1).scan(0.0, |s, i| {
+                        *s += stop_and_go_step(i);
+                        Some(*s)
+                    }))
+                    .collect(),
+                _ => {
+                    let step = if fast { 3.0 } else { 1.0 };
+                    (0..n).map(|i| step * i as f64).collect()
+                }
+            };
             let s0 = 0.3 * layout.pitch;
-            let need = s0 + step * (n - 1) as f64 + 2.0 * layout.pitch;
+            let need = s0 + arc[n - 1] + 2.0 * layout.pitch;
             let route = random_route(layout, &mut rng, need);
             let path = Path::from_route(layout, &route, false, lane);
             let (yaw, pitch, roll, weave, height) = if fast {
@@ -424,7 +468,7 @@ pub fn trajectory_poses(
             let base_h = if fast { 2.0 } else { 1.5 };
             Ok((0..n)
                 .map(|i| {
-                    let s = s0 + step * i as f64;
+                    let s = s0 + arc[i];
                     let h = path.heading(s);
                     let p = add(path.at(s), mul(right(h), weave.at(s)));
                     pose_at(

@@ -148,7 +148,14 @@ fn data_err(e: impl std::fmt::Display) -> FlowError {
 fn build_routes(worlds: &[Arc<World>], frames: usize, seed: u64) -> Result<Vec<Route>, FlowError> {
     let mut routes = Vec::new();
     for (wi, w) in worlds.iter().enumerate() {
-        for (ki, kind) in TrajectoryKind::ALL.into_iter().enumerate() {
+        // The training mix's four kinds (`stopgo` is `drive` with stops).
+        let kinds = [
+            TrajectoryKind::Loop,
+            TrajectoryKind::Figure8,
+            TrajectoryKind::Fast,
+            TrajectoryKind::Drive,
+        ];
+        for (ki, kind) in kinds.into_iter().enumerate() {
             let poses = trajectory_poses(kind, w.layout(), frames, seed ^ (wi * 16 + ki) as u64)
                 .map_err(data_err)?;
             routes.push(Route {

@@ -121,7 +121,7 @@ mod flowloop_rerun_defaults {
 /// Options of the `synth` source.
 #[derive(clap::Args)]
 pub struct SynthArgs {
-    /// Camera trajectory: loop, figure8, fast or drive.
+    /// Camera trajectory: loop, figure8, fast, drive or stopgo (drive with stops).
     #[arg(long, default_value = "loop")]
     trajectory: TrajectoryKind,
     /// Number of frames.

@@ -10,7 +10,7 @@ pub struct Args {
     /// Output directory (created if missing; existing files are overwritten).
     #[arg(long)]
     out: std::path::PathBuf,
-    /// Camera trajectory: loop, figure8, fast or drive.
+    /// Camera trajectory: loop, figure8, fast, drive or stopgo (drive with stops).
     #[arg(long, default_value = "loop")]
     trajectory: TrajectoryKind,
     /// Number of frames.

@@ -26,12 +26,17 @@
 //!    step's motion ([`ScaleSource::Predicted`], constant velocity) and becomes a fresh
 //!    reference with new corners, and the scale chain goes on from the last step's length;
 //!    if the median displacement is below [`GeometricConfig::min_parallax_px`] the camera has
-//!    not moved enough: the reference is kept and the frame gets the reference's pose;
+//!    not moved enough: the reference is kept and the frame gets the reference's pose; if the
+//!    tracks' median displacement since the *previous frame* is below
+//!    [`GeometricConfig::standstill_px`], the camera stands still (a car waiting at a light):
+//!    the frame keeps the previous frame's pose and the speed is zero, so no motion is
+//!    predicted while it stands;
 //! 3. otherwise `cur_from_ref` is estimated with the 5-point solver in RANSAC
 //!    ([`relative_pose_5pt`]) and the inliers are triangulated with a unit baseline;
 //! 4. the step's length `s` is the median ratio `|X_prev| / |X_unit|` over tracks triangulated
 //!    both in the previous step (`X_prev`, expressed in the reference frame at the chain's scale)
-//!    and in this one (`X_unit`). With too few such tracks the last speed is carried over;
+//!    and in this one (`X_unit`). With too few such tracks the last measured speed is carried
+//!    over (a predicted step does not update the speed, so predictions do not compound);
 //!    with ground truth and [`GeometricConfig::ground_truth_scale`] the true length is used;
 //!    then a sliding-window bundle adjustment ([`GeometricConfig::window_keyframes`]) refines
 //!    the step against the landmarks of the last references, with the two oldest held, so the
@@ -88,6 +93,12 @@ pub struct GeometricConfig {
     pub max_forward_backward_px: f32,
     /// Median displacement below which the reference is kept, pixels.
     pub min_parallax_px: f64,
+    /// Median displacement of the tracks since the previous frame below which the camera
+    /// stands still, pixels: the frame keeps the previous pose and the speed becomes zero (0:
+    /// no standstill detection). On the synthetic `stopgo` route a car braking to a stop 2
+    /// frames after a reference was taken kept 2 px of parallax to it while standing, and the
+    /// carried-over speed blew the scale up to 1e14 m per frame (`tests/odometry.rs`).
+    pub standstill_px: f64,
     /// Median displacement since the reference, as a fraction of the image width, from which
     /// a measured frame becomes the new reference (0: every measured frame does). A frame
     /// below it gets its pose from the 5-point fit against the reference and the reference's
@@ -127,6 +138,7 @@ impl Default for GeometricConfig {
             lk_backward_levels: 0,
             max_forward_backward_px: 1.0,
             min_parallax_px: 1.5,
+            standstill_px: 0.15,
             reference_parallax: 0.02,
             ransac_threshold_px: 1.0,
             ransac_iterations: 1000,
@@ -543,6 +555,8 @@ impl Odometry for GeometricOdometry {
             None => None,
         };
         lap(&mut self.stage_ms[Stage::FlowPrior as usize], &mut t);
+        // Where the tracks were seen in the previous frame, before a prior moves their seeds.
+        let seen: HashMap<u64, [f32; 2]> = self.tracks.iter().map(|t| (t.id, t.last)).collect();
         if let Some(flow) = &prior {
             if (flow.width, flow.height) != (k.width as usize, k.height as usize) {
                 return Err(OdometryError::BadFrame {
@@ -642,7 +656,24 @@ impl Odometry for GeometricOdometry {
                 correspondences,
             }));
         }
-        if parallax < self.cfg.min_parallax_px {
+        // The LK tracks' median motion since the previous frame: below `standstill_px` the
+        // camera stands still.
+        let frame_motion = median(
+            followed[..lk_count]
+                .iter()
+                .filter_map(|(t, p)| {
+                    let q = seen.get(&t.id)?;
+                    Some(f64::from((p[0] - q[0]).hypot(p[1] - q[1])))
+                })
+                .collect(),
+        );
+        let standing = frame_motion.is_some_and(|m| m < self.cfg.standstill_px);
+        if parallax < self.cfg.min_parallax_px || standing {
+            if standing {
+                // No speed to carry over once the camera moves again.
+                self.speed = 0.0;
+                self.last_motion = Se3::identity();
+            }
             let correspondences = correspondences(&followed, None);
             hold(self, followed);
             return Ok(Some(OdometryEstimate {
@@ -753,7 +784,11 @@ impl Odometry for GeometricOdometry {
         if !becomes_reference {
             let ref_from_cur = cur_from_ref.inverse();
             self.last_motion = self.ref_from_last.inverse() * ref_from_cur;
-            self.speed = self.last_motion.translation.norm();
+            // A predicted step (constant speed) keeps the speed it came from: taken as the new
+            // speed, `speed * frames_since_reference` would compound on every predicted frame.
+            if scale != ScaleSource::ConstantSpeed {
+                self.speed = self.last_motion.translation.norm();
+            }
             self.ref_from_last = ref_from_cur;
             let inliers = two_view.inlier_count();
             hold(self, followed);
