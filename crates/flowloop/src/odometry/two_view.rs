@@ -3,11 +3,11 @@
 //! crate's types. Shared by odometry and loop verification.
 //!
 //! The steps are those of kornia-3d's `TwoViewEstimator::estimate` with the Nistér 5-point
-//! solver, composed here from kornia's public parts, with one change: the winner's inliers are
+//! solver, composed here from kornia's public parts, with two changes: the winner's inliers are
 //! triangulated by the same linear (DLT) method on a stack-allocated 4x4 SVD (nalgebra) instead
-//! of a heap-allocated one (faer), 1.1 against 3.5 us per point. With 1,000-2,000 inliers, as
+//! of a heap-allocated one (faer), 1.1 against 3.5 us per point (with 1,000-2,000 inliers, as
 //! a KITTI frame or a verified loop has, that was most of the estimate's time after its
-//! RANSAC.
+//! RANSAC), and on the other core while the pose is refined.
 
 use crate::geometry::{Mat3, PinholeIntrinsics, Se3, Vec3};
 use kornia_3d::pose::{
@@ -195,20 +195,24 @@ pub fn relative_pose_5pt(
     }
     let (r_k, t_k) = candidates[best];
     let (r, t) = (mat_from_kornia(&r_k), Vec3::new(t_k.x, t_k.y, t_k.z));
-    let points = triangulate_inliers(x1, x2, k1, k2, &inliers, &r, &t, config.min_parallax_deg);
-
-    let (r_k, t_k): (Mat3F64, Vec3F64) = LmRefiner::default().refine(
-        r_k,
-        t_k,
-        &RefineContext {
-            x1: &p1,
-            x2: &p2,
-            k1: &kk1,
-            k2: &kk2,
-            inliers: &inliers,
-            inlier_count,
-            residual_threshold,
-            model,
+    // The points are triangulated under the voted pose, beside its refinement.
+    let (points, (r_k, t_k)): (_, (Mat3F64, Vec3F64)) = rayon::join(
+        || triangulate_inliers(x1, x2, k1, k2, &inliers, &r, &t, config.min_parallax_deg),
+        || {
+            LmRefiner::default().refine(
+                r_k,
+                t_k,
+                &RefineContext {
+                    x1: &p1,
+                    x2: &p2,
+                    k1: &kk1,
+                    k2: &kk2,
+                    inliers: &inliers,
+                    inlier_count,
+                    residual_threshold,
+                    model,
+                },
+            )
         },
     );
     let r = mat_from_kornia(&r_k);
