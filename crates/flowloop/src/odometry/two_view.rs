@@ -84,8 +84,10 @@ pub struct TwoViewParams {
 /// Estimates `cam2_from_cam1` (unit translation) from pixel correspondences `x1[i] <-> x2[i]` of
 /// two views with intrinsics `k1`, `k2` (undistorted pixels): kornia-3d's Nistér 5-point solver
 /// in RANSAC and, in parallel, its homography RANSAC; the homography's decomposition when it
-/// explains clearly more points ([`HOMOGRAPHY_PREFERENCE`]); the cheirality vote over the
-/// candidate poses; kornia's Levenberg-Marquardt refinement (see the [module docs](self)).
+/// explains clearly more points (more than 0.95 of the essential matrix's inliers); the
+/// cheirality vote over the candidate poses; kornia's Levenberg-Marquardt refinement. The
+/// points are triangulated by the DLT under the voted pose, beside the refinement, on
+/// nalgebra's stack 4x4 SVD.
 ///
 /// # Errors
 /// [`TwoViewError`] if there are fewer than `params.min_inliers` correspondences or no model is
