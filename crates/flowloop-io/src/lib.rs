@@ -9,7 +9,7 @@
 //! Every reader reports bad input as an error that names the file and the line or byte offset.
 //!
 //! # Features
-//! - `mcap`: ROS 2 / Foxglove MCAP bags as a frame source ([`input::McapSequence`]).
+//! - `mcap`: ROS 2 / Foxglove MCAP bags as a frame source ([`input::McapSource`]).
 
 pub mod formats;
 pub mod input;

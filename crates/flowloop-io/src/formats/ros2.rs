@@ -119,7 +119,7 @@ impl Pose {
     ///
     /// # Errors
     /// A message if a value is not finite or `| |q| − 1 |` exceeds
-    /// [`QUATERNION_TOLERANCE`](super::QUATERNION_TOLERANCE).
+    /// [`QUATERNION_TOLERANCE`].
     pub fn to_se3(&self) -> Result<Se3, String> {
         let [x, y, z, w] = self.orientation;
         if self

@@ -493,8 +493,9 @@ pub(crate) fn resample_weights(n_in: usize, n_out: usize) -> Vec<f32> {
     m
 }
 
-/// Resamples `[B, C, H, W]` to `[B, C, out_h, out_w]` with [`resample_weights`] (differentiable:
-/// two matrix products).
+/// Resamples `[B, C, H, W]` to `[B, C, out_h, out_w]` by adaptive average pooling when
+/// shrinking and bilinear interpolation (half-pixel centres) when growing, as two matrix
+/// products (differentiable).
 pub fn resample2d(x: &Tensor, out_h: usize, out_w: usize) -> Result<Tensor> {
     let (b, c, h, w) = x.dims4()?;
     if (h, w) == (out_h, out_w) {

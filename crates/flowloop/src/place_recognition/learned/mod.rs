@@ -6,7 +6,7 @@
 //! - [`distill`] (from `flowloop-nn`): HWGQ, shared knowledge, best-teacher choice, attention
 //!   transfer, soft/hard KD, mutual learning and matching losses;
 //! - [`train`]: [`PlaceSource`] batches, [`TeacherSet`], [`StudentTrainer`];
-//! - [`LearnedDescriber`]: a trained network as a [`Describer`](super::Describer) for the
+//! - [`LearnedDescriber`]: a trained network as a [`Describer`] for the
 //!   database, `flowloop vpr-eval` and the loop closer.
 //!
 //! # Weight files
