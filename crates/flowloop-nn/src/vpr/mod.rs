@@ -7,7 +7,7 @@
 
 mod blocks;
 pub mod distill;
-mod nets;
+pub mod nets;
 
 pub use nets::{
     Arch, NetOutput, VprNet, VprNetConfig, images_to_tensor, l2_normalize_rows, standardize,

@@ -2,7 +2,7 @@
 //! goes ([`TrajectoryObserver`]) and MCAP bags (feature `mcap`) with the estimated poses,
 //! trajectory snapshots and loop closures.
 
-mod trajectory;
+pub mod trajectory;
 
 pub use trajectory::{TrajectoryObserver, TrajectoryObserverHandle};
 
@@ -10,7 +10,7 @@ pub use trajectory::{TrajectoryObserver, TrajectoryObserverHandle};
 pub mod mcap;
 
 #[cfg(feature = "mcap")]
-mod observer;
+pub mod observer;
 
 #[cfg(feature = "mcap")]
 pub use self::mcap::{LoopClosureEvent, McapResultWriter, McapWriterOptions, OutputError};

@@ -4,17 +4,17 @@
 //! The pipeline talks to this stage through the [`LoopCloser`] trait, so any recognizer (the raw
 //! thumbnail baseline, the distilled student, the triple head's mixer) plugs in.
 
-mod closer;
-mod database;
+pub mod closer;
+pub mod database;
 mod eval;
 mod hamming;
-mod index;
+pub mod index;
 #[cfg(feature = "learned")]
 pub mod learned;
 mod loop_eval;
 mod raw;
 mod topk;
-mod verify;
+pub mod verify;
 
 pub use closer::{CloserStats, CloserTimings, DescriptorLoopCloser, LoopCloserParams};
 pub use raw::{RawDescriptor, thumbnail};

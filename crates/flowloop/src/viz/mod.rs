@@ -36,9 +36,9 @@
 //! The recording is written by Rerun's background threads; call [`RerunHandle::finish`] after
 //! [`crate::pipeline::Slam::finish`] to flush it and learn of any logging error.
 
-mod ate;
-mod blueprint;
-mod color;
+pub mod ate;
+pub mod blueprint;
+pub mod color;
 mod convert;
 mod observer;
 
