@@ -555,8 +555,11 @@ impl Odometry for GeometricOdometry {
             None => None,
         };
         lap(&mut self.stage_ms[Stage::FlowPrior as usize], &mut t);
-        // Where the tracks were seen in the previous frame, before a prior moves their seeds.
-        let seen: HashMap<u64, [f32; 2]> = self.tracks.iter().map(|t| (t.id, t.last)).collect();
+        // Where the tracks were seen in the previous frame, kept only when a prior is about to
+        // move their seeds (`last`); without one, `last` is that position.
+        let seen: Option<HashMap<u64, [f32; 2]>> = prior
+            .as_ref()
+            .map(|_| self.tracks.iter().map(|t| (t.id, t.last)).collect());
         if let Some(flow) = &prior {
             if (flow.width, flow.height) != (k.width as usize, k.height as usize) {
                 return Err(OdometryError::BadFrame {
@@ -662,7 +665,10 @@ impl Odometry for GeometricOdometry {
             followed[..lk_count]
                 .iter()
                 .filter_map(|(t, p)| {
-                    let q = seen.get(&t.id)?;
+                    let q = match &seen {
+                        Some(seen) => *seen.get(&t.id)?,
+                        None => t.last,
+                    };
                     Some(f64::from((p[0] - q[0]).hypot(p[1] - q[1])))
                 })
                 .collect(),

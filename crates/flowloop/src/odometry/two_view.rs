@@ -161,12 +161,10 @@ pub fn relative_pose_5pt(
     // The cheirality vote: the candidate that puts the most inliers in front of both cameras
     // (closed-form midpoint depths), refused when the runner-up comes close.
     let config = TriangulationConfig::default();
-    let ray = |k: &PinholeIntrinsics, p: &[f64; 2]| {
-        let (x, y) = pinhole(k, p);
-        Vec3::new(x, y, 1.0).normalize()
-    };
-    let rays1: Vec<Vec3> = x1.iter().map(|p| ray(k1, p)).collect();
-    let rays2: Vec<Vec3> = x2.iter().map(|p| ray(k2, p)).collect();
+    let (n1, n2) = (pinhole(k1, x1), pinhole(k2, x2));
+    let ray = |&(x, y): &(f64, f64)| Vec3::new(x, y, 1.0).normalize();
+    let rays1: Vec<Vec3> = n1.iter().map(ray).collect();
+    let rays2: Vec<Vec3> = n2.iter().map(ray).collect();
     let min_parallax_sin2 = config.min_parallax_deg.to_radians().sin().powi(2);
     let (mut best, mut best_count, mut second_count) = (None, 0, 0);
     for (idx, (r, t)) in candidates.iter().enumerate() {
@@ -199,7 +197,7 @@ pub fn relative_pose_5pt(
     let (r, t) = (mat_from_kornia(&r_k), Vec3::new(t_k.x, t_k.y, t_k.z));
     // The points are triangulated under the voted pose, beside its refinement.
     let (points, (r_k, t_k)): (_, (Mat3F64, Vec3F64)) = rayon::join(
-        || triangulate_inliers(x1, x2, k1, k2, &inliers, &r, &t, config.min_parallax_deg),
+        || triangulate_inliers(&n1, &n2, &inliers, &r, &t, config.min_parallax_deg),
         || {
             LmRefiner::default().refine(
                 r_k,
@@ -231,10 +229,13 @@ pub fn relative_pose_5pt(
     })
 }
 
-/// Normalised coordinates of an undistorted pixel (the distortion of `k` is not applied: the
+/// Normalised coordinates of undistorted pixels (the distortion of `k` is not applied: the
 /// correspondences are undistorted pixels, as kornia's pinhole matrix takes them).
-fn pinhole(k: &PinholeIntrinsics, p: &[f64; 2]) -> (f64, f64) {
-    ((p[0] - k.cx) / k.fx, (p[1] - k.cy) / k.fy)
+fn pinhole(k: &PinholeIntrinsics, pixels: &[[f64; 2]]) -> Vec<(f64, f64)> {
+    pixels
+        .iter()
+        .map(|p| ((p[0] - k.cx) / k.fx, (p[1] - k.cy) / k.fy))
+        .collect()
 }
 
 /// Inliers whose two rays meet in front of both cameras of `x2 = r x1 + t` (closed-form
@@ -272,26 +273,22 @@ fn in_front_count(
         .count()
 }
 
-/// Triangulates the inliers under `x2 = r x1 + t` by the linear (DLT) method, keeping the points
-/// in front of both cameras whose rays are at least `min_parallax_deg` apart: `(index, point in
-/// camera 1)`.
-#[allow(clippy::too_many_arguments)]
+/// Triangulates the inliers (normalised coordinates `n1[i] <-> n2[i]`) under `x2 = r x1 + t` by
+/// the linear (DLT) method, keeping the points in front of both cameras whose rays are at least
+/// `min_parallax_deg` apart: `(index, point in camera 1)`.
 fn triangulate_inliers(
-    x1: &[[f64; 2]],
-    x2: &[[f64; 2]],
-    k1: &PinholeIntrinsics,
-    k2: &PinholeIntrinsics,
+    n1: &[(f64, f64)],
+    n2: &[(f64, f64)],
     inliers: &[bool],
     r: &Mat3,
     t: &Vec3,
     min_parallax_deg: f64,
 ) -> Vec<(usize, Vec3)> {
     let min_cos = min_parallax_deg.to_radians().cos();
-    (0..x1.len())
+    (0..n1.len())
         .filter(|&i| inliers[i])
         .filter_map(|i| {
-            let (a, b) = (pinhole(k1, &x1[i]), pinhole(k2, &x2[i]));
-            let p = triangulate_dlt(a, b, r, t)?;
+            let p = triangulate_dlt(n1[i], n2[i], r, t)?;
             let p2 = r * p + t;
             if p.z <= 0.0 || p2.z <= 0.0 {
                 return None;

@@ -1191,8 +1191,6 @@ mod tests {
             .collect()
     }
 
-    /// The one-pass matcher returns kornia's two-pass matches exactly, ties and edge sizes
-    /// included.
     #[test]
     fn ransac_iterations_follow_the_all_inlier_sample_probability() {
         // log(1 - 0.999) / log(1 - 0.5^5) = 217.6.
@@ -1210,6 +1208,8 @@ mod tests {
         assert_eq!(ransac_iterations_for(f64::NAN, 0.999), usize::MAX);
     }
 
+    /// The one-pass matcher returns kornia's two-pass matches exactly, ties and edge sizes
+    /// included.
     #[test]
     fn mutual_matches_are_kornias_matches() {
         let base = descriptors(500, &[], 1);
