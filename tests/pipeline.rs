@@ -689,3 +689,114 @@ fn a_failing_graph_backend_in(thread: LoopClosingThread) {
     let (before, after) = (ate(&r.odometry_trajectory, &gt), ate(&r.trajectory, &gt));
     assert!(after < 0.3 * before, "{before} -> {after}");
 }
+
+/// Straight-line odometry, 1 m per frame along `z`, each frame a new reference with the
+/// information `diag(1e4 (translation), 1e6 (rotation))`, except frame `weak` (`1e-2`).
+struct StraightOdometry {
+    last: Option<usize>,
+    weak: usize,
+}
+
+impl Odometry for StraightOdometry {
+    fn name(&self) -> &'static str {
+        "straight"
+    }
+    fn track(&mut self, frame: &Frame) -> Result<Option<OdometryEstimate>, OdometryError> {
+        let info = if frame.index == self.weak {
+            Mat6::identity() * 1e-2
+        } else {
+            Mat6::from_diagonal(&Vec6::new(1e4, 1e4, 1e4, 1e6, 1e6, 1e6))
+        };
+        let out = self.last.map(|i| OdometryEstimate {
+            reference: i,
+            ref_from_cur: Se3::from_translation(Vec3::new(0.0, 0.0, 1.0)),
+            information: info,
+            scale: ScaleSource::Triangulation,
+            parallax_px: 4.0,
+            inliers: 100,
+            new_reference: true,
+            correspondences: Vec::new(),
+            flow: None,
+        });
+        self.last = Some(frame.index);
+        Ok(out)
+    }
+}
+
+/// With `odometry_edges = "propagated"` an edge's information is the inverse of the unmodelled
+/// floor plus its frames' covariances chained: along the line, three steps of variance 1e-4
+/// add 3e-4 to the translation and (relative to 1 m steps) to the log scale, exactly; an edge
+/// over the weak frame is far softer (its scale at the cap); no edge is firmer than the
+/// fixed information. With `fixed`, every edge is `fixed_information()`.
+#[test]
+fn odometry_edges_carry_the_propagated_information_of_their_frames() {
+    use flowloop::pipeline::{
+        MAX_LOG_SCALE_VARIANCE, OdometryEdgeInformation, fixed_information, unmodelled_covariance,
+    };
+    let run = |edges: OdometryEdgeInformation| {
+        let config = SlamConfig {
+            keyframes: KeyframePolicy {
+                min_parallax_px: 10.0,
+                max_rotation_deg: 90.0,
+                max_interval_s: 100.0,
+            },
+            odometry_edges: edges,
+            loop_closure: LoopClosureKind::None,
+            ..SlamConfig::default()
+        };
+        let mut slam = SlamBuilder::new(config)
+            .odometry(Box::new(StraightOdometry {
+                last: None,
+                weak: 8,
+            }))
+            .build()
+            .unwrap();
+        for i in 0..13 {
+            let pose = Se3::from_translation(Vec3::new(0.0, 0.0, i as f64));
+            slam.process(&frame(i, pose)).unwrap();
+        }
+        slam.finish()
+    };
+    let fixed = run(OdometryEdgeInformation::Fixed);
+    assert_eq!(fixed.edges.len(), 4);
+    assert!(
+        fixed
+            .edges
+            .iter()
+            .all(|e| e.information == fixed_information())
+    );
+
+    let r = run(OdometryEdgeInformation::Propagated);
+    // Keyframes 0, 3, 6, 9, 12: the edge 6 -> 9 spans the weak frame 8.
+    assert_eq!(r.keyframes, vec![0, 3, 6, 9, 12]);
+    let floor = unmodelled_covariance();
+    for (k, e) in r.edges.iter().enumerate() {
+        let info = &e.information;
+        let firmer = fixed_information() - info;
+        assert!(
+            firmer.symmetric_eigen().eigenvalues.min() > -1e-6 * info.abs().max(),
+            "edge {k} is firmer than the fixed information"
+        );
+        if k == 2 {
+            for d in 0..6 {
+                assert!(
+                    info[(d, d)] < 0.02,
+                    "weak edge, direction {d}: {}",
+                    info[(d, d)]
+                );
+            }
+            // The scale variance of an unmeasured step is capped.
+            let cap = 1.0 / (MAX_LOG_SCALE_VARIANCE + floor[(6, 6)]);
+            assert!((info[(6, 6)] / cap - 1.0).abs() < 1e-9, "{}", info[(6, 6)]);
+        } else {
+            for d in [2, 6] {
+                let expected = 1.0 / (floor[(d, d)] + 3e-4);
+                assert!(
+                    (info[(d, d)] / expected - 1.0).abs() < 1e-9,
+                    "edge {k}, direction {d}: {} vs {expected}",
+                    info[(d, d)]
+                );
+            }
+        }
+    }
+}

@@ -486,26 +486,66 @@ fn correspondences(
         .collect()
 }
 
-/// Information of an estimate: rotation precision grows with the inlier count, translation is
-/// down-weighted when its scale was assumed rather than measured.
-fn information(inliers: usize, scale: ScaleSource) -> Mat6 {
+/// Standard deviation of a step's length relative to the step, by where its scale came from:
+/// the variance the pose graph's odometry edges give the monocular scale (pipeline module
+/// `uncertainty`).
+fn relative_length_sigma(scale: ScaleSource) -> f64 {
+    match scale {
+        ScaleSource::GroundTruth => 1e-3,
+        ScaleSource::Triangulation => 0.05,
+        ScaleSource::ConstantSpeed => 0.2,
+        ScaleSource::None | ScaleSource::Predicted => 1.0,
+    }
+}
+
+/// Shortest step length the translation's standard deviations are taken relative to (chain
+/// units; a held pose has none).
+const MIN_STEP_LENGTH: f64 = 1e-3;
+
+/// Information of an estimate `ref_from_cur` in its right-perturbation tangent `[rho; omega]`
+/// (`rho` in the current camera's frame):
+///
+/// - rotation: `(32 mrad / sqrt(n))^-2` for `n` inliers (none for a predicted motion);
+/// - translation, relative to the step length `L`: along the step `σ = L ·`
+///   [`relative_length_sigma`] (the scale), across it `σ = L · 0.3 / sqrt(n)` rad (the
+///   5-point direction; 1 rad without inliers). So the information does not depend on the
+///   chain's arbitrary monocular unit. When the step was not measured (`ScaleSource::None` or
+///   `Predicted`), `L` is at least `speed`, the last measured step per frame: a held pose
+///   says the camera may have moved that far.
+fn information(inliers: usize, scale: ScaleSource, ref_from_cur: &Se3, speed: f64) -> Mat6 {
+    use crate::geometry::Mat3;
     let n = inliers.max(1) as f64;
-    let rot = n * 1.0e3; // ~ (1 mrad / sqrt(n))^-2
-    let trans = match scale {
-        ScaleSource::GroundTruth => n * 1.0e2,
-        ScaleSource::Triangulation => n * 2.0,
-        ScaleSource::ConstantSpeed => 1.0,
-        ScaleSource::None | ScaleSource::Predicted => 1e-3,
-    };
     // A predicted motion measured no rotation either.
     let rot = if scale == ScaleSource::Predicted {
         1.0
     } else {
-        rot
+        n * 1.0e3
     };
-    Mat6::from_diagonal(&crate::geometry::Vec6::new(
-        trans, trans, trans, rot, rot, rot,
-    ))
+    let t_cur = ref_from_cur.rotation.inverse() * ref_from_cur.translation;
+    let unmeasured = matches!(scale, ScaleSource::None | ScaleSource::Predicted);
+    let length = t_cur
+        .norm()
+        .max(if unmeasured { speed } else { 0.0 })
+        .max(MIN_STEP_LENGTH);
+    let dir = if t_cur.norm() >= MIN_STEP_LENGTH {
+        t_cur / t_cur.norm()
+    } else {
+        crate::geometry::Vec3::z()
+    };
+    let along = (relative_length_sigma(scale) * length).powi(2);
+    let across = if inliers == 0 {
+        length.powi(2)
+    } else {
+        (0.3 / n.sqrt() * length).powi(2)
+    };
+    let p = dir * dir.transpose();
+    let trans = p / along + (Mat3::identity() - p) / across;
+    let mut info = Mat6::zeros();
+    info.fixed_view_mut::<3, 3>(0, 0).copy_from(&trans);
+    for k in 3..6 {
+        info[(k, k)] = rot;
+    }
+    info
 }
 
 impl Odometry for GeometricOdometry {
@@ -650,7 +690,7 @@ impl Odometry for GeometricOdometry {
             return Ok(Some(OdometryEstimate {
                 reference: ref_index,
                 ref_from_cur,
-                information: information(0, ScaleSource::Predicted),
+                information: information(0, ScaleSource::Predicted, &ref_from_cur, self.speed),
                 scale: ScaleSource::Predicted,
                 parallax_px: parallax,
                 inliers: 0,
@@ -685,7 +725,7 @@ impl Odometry for GeometricOdometry {
             return Ok(Some(OdometryEstimate {
                 reference: ref_index,
                 ref_from_cur: self.ref_from_last,
-                information: information(0, ScaleSource::None),
+                information: information(0, ScaleSource::None, &self.ref_from_last, self.speed),
                 scale: ScaleSource::None,
                 parallax_px: parallax,
                 inliers: 0,
@@ -727,7 +767,7 @@ impl Odometry for GeometricOdometry {
                 return Ok(Some(OdometryEstimate {
                     reference: ref_index,
                     ref_from_cur: self.ref_from_last,
-                    information: information(0, ScaleSource::None),
+                    information: information(0, ScaleSource::None, &self.ref_from_last, self.speed),
                     scale: ScaleSource::None,
                     parallax_px: parallax,
                     inliers: 0,
@@ -802,7 +842,7 @@ impl Odometry for GeometricOdometry {
             return Ok(Some(OdometryEstimate {
                 reference: ref_index,
                 ref_from_cur,
-                information: information(inliers, scale),
+                information: information(inliers, scale, &ref_from_cur, self.speed),
                 scale,
                 parallax_px: parallax,
                 inliers,
@@ -875,7 +915,7 @@ impl Odometry for GeometricOdometry {
         Ok(Some(OdometryEstimate {
             reference: ref_index,
             ref_from_cur: cur_from_ref.inverse(),
-            information: information(inliers, scale),
+            information: information(inliers, scale, &cur_from_ref.inverse(), self.speed),
             scale,
             parallax_px: parallax,
             inliers,

@@ -177,4 +177,9 @@ pub struct SlamConfig {
     /// Where a keyframe's loop closing runs: `"background"` (the default: on a thread of its
     /// own beside the odometry, the same result) or `"caller"`.
     pub loop_closing_thread: super::LoopClosingThread,
+    /// The information of the graph's odometry edges: `"fixed"` (the default: one constant,
+    /// [`super::fixed_information`]) or `"propagated"` (from the odometry's estimates since the
+    /// previous keyframe, softer where the odometry was weak; measured against `fixed` in
+    /// [`super::OdometryEdgeInformation`]).
+    pub odometry_edges: super::OdometryEdgeInformation,
 }

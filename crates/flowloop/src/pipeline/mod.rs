@@ -28,12 +28,17 @@ mod closing;
 mod config;
 mod graph;
 mod observer;
+mod uncertainty;
 
 pub use crate::pose_graph::EdgeKind;
 pub use closing::LoopClosingThread;
 pub use config::{ConfigError, KeyframePolicy, LoopClosureKind, OdometryKind, SlamConfig};
 pub use graph::Sim3GraphBackend;
 pub use observer::{Observer, StageTimings};
+pub use uncertainty::{
+    MAX_LOG_SCALE_VARIANCE, MAX_TANGENT_VARIANCE, MIN_VARIANCE, OdometryEdgeInformation,
+    fixed_information, unmodelled_covariance,
+};
 
 use crate::geometry::{Mat7, Se3, Sim3, Trajectory};
 use crate::input::Frame;
@@ -434,6 +439,7 @@ impl SlamBuilder {
             rejected: Vec::new(),
             parallax_since_keyframe: 0.0,
             reference: None,
+            chain: uncertainty::Chain::default(),
         })
     }
 }
@@ -463,6 +469,9 @@ pub struct Slam {
     parallax_since_keyframe: f64,
     /// The odometry's current reference frame and its odometry pose.
     reference: Option<(usize, Se3)>,
+    /// The covariance from the last keyframe to the odometry's reference (module
+    /// `uncertainty`).
+    chain: uncertainty::Chain,
 }
 
 /// The lengths of the pipeline's lists (and the parallax) before a frame, restored if it fails.
@@ -473,6 +482,7 @@ struct Checkpoint {
     loops: usize,
     rejected_candidates: usize,
     parallax_since_keyframe: f64,
+    chain: uncertainty::Chain,
 }
 
 /// The loop-closing results a frame's output carries.
@@ -621,6 +631,7 @@ impl Slam {
             self.loops.truncate(c.loops);
             self.rejected_candidates.truncate(c.rejected_candidates);
             self.parallax_since_keyframe = c.parallax_since_keyframe;
+            self.chain = c.chain;
             // `self.reference` is deliberately kept: it mirrors the odometry backend, which has
             // already moved on to this frame.
         }
@@ -634,6 +645,7 @@ impl Slam {
             loops: self.loops.len(),
             rejected_candidates: self.rejected_candidates.len(),
             parallax_since_keyframe: self.parallax_since_keyframe,
+            chain: self.chain,
         }
     }
 
@@ -693,6 +705,7 @@ impl Slam {
         // frame keeps them.
         self.checkpoint = Checkpoint {
             parallax_since_keyframe: self.checkpoint.parallax_since_keyframe,
+            chain: self.checkpoint.chain,
             ..self.checkpoint_now()
         };
         applied.keyframe = Some(keyframe);
@@ -726,8 +739,13 @@ impl Slam {
         {
             parallax_since += e.parallax_px;
         }
+        // The covariance from the last keyframe to this frame.
+        let chain = est
+            .as_ref()
+            .map_or_else(uncertainty::Chain::default, |e| self.chain.through(e));
         if est.as_ref().is_none_or(|e| e.new_reference) {
             self.reference = Some((frame.index, odom_pose));
+            self.chain = chain;
         }
         let make_keyframe = self.is_keyframe(&odom_pose, parallax_since, frame.timestamp);
         self.parallax_since_keyframe = if make_keyframe { 0.0 } else { parallax_since };
@@ -739,7 +757,10 @@ impl Slam {
             if let Some(closed) = self.closing.join()? {
                 self.apply(closed, &mut applied);
             }
-            self.add_keyframe(frame, odom_pose);
+            self.add_keyframe(frame, odom_pose, &chain);
+            // The next edge starts here (module `uncertainty`: when this frame is not the
+            // odometry's reference, its share of the reference's error is not carried on).
+            self.chain = uncertainty::Chain::default();
             if self.closing.is_on() {
                 let kf_id = self.keyframes.len() - 1;
                 let world_from_kf = self.keyframes[kf_id].world_from_kf;
@@ -802,7 +823,7 @@ impl Slam {
         Ok(out)
     }
 
-    fn add_keyframe(&mut self, frame: &Frame, odom_pose: Se3) {
+    fn add_keyframe(&mut self, frame: &Frame, odom_pose: Se3, chain: &uncertainty::Chain) {
         let world_from_kf = match self.keyframes.last() {
             // Propagate the previous keyframe's correction to the new one.
             Some(prev) => {
@@ -812,7 +833,12 @@ impl Slam {
                     from: id - 1,
                     to: id,
                     measurement: Sim3::from(rel),
-                    information: odometry_information(),
+                    information: match self.config.odometry_edges {
+                        OdometryEdgeInformation::Propagated => {
+                            chain.information(&uncertainty::unmodelled_covariance())
+                        }
+                        OdometryEdgeInformation::Fixed => fixed_information(),
+                    },
                     kind: EdgeKind::Odometry,
                 });
                 prev.world_from_kf * Sim3::from(rel)
@@ -931,14 +957,6 @@ fn loop_closer_of(
             .into());
         }
     }))
-}
-
-/// Information of an odometry edge between keyframes: rotation well measured, translation
-/// reasonably, scale change weakly (monocular scale drifts).
-fn odometry_information() -> Mat7 {
-    Mat7::from_diagonal(&crate::geometry::Vec7::from_column_slice(&[
-        1.0e2, 1.0e2, 1.0e2, 1.0e4, 1.0e4, 1.0e4, 1.0e2,
-    ]))
 }
 
 /// The ground-truth evaluation of a run ([`evaluate_run`]).
