@@ -522,13 +522,14 @@ fn information(inliers: usize, scale: ScaleSource, ref_from_cur: &Se3, speed: f6
         n * 1.0e3
     };
     let t_cur = ref_from_cur.rotation.inverse() * ref_from_cur.translation;
+    let norm = t_cur.norm();
     let unmeasured = matches!(scale, ScaleSource::None | ScaleSource::Predicted);
-    let length = t_cur
-        .norm()
+    let length = norm
         .max(if unmeasured { speed } else { 0.0 })
         .max(MIN_STEP_LENGTH);
-    let dir = if t_cur.norm() >= MIN_STEP_LENGTH {
-        t_cur / t_cur.norm()
+    // A step too short for a direction: the optical axis.
+    let dir = if norm >= MIN_STEP_LENGTH {
+        t_cur / norm
     } else {
         crate::geometry::Vec3::z()
     };

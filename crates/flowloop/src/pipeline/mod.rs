@@ -739,10 +739,12 @@ impl Slam {
         {
             parallax_since += e.parallax_px;
         }
-        // The covariance from the last keyframe to this frame.
-        let chain = est
-            .as_ref()
-            .map_or_else(uncertainty::Chain::default, |e| self.chain.through(e));
+        // The covariance from the last keyframe to this frame (only the propagated edges read
+        // it).
+        let chain = match (&est, self.config.odometry_edges) {
+            (Some(e), OdometryEdgeInformation::Propagated) => self.chain.through(e),
+            _ => uncertainty::Chain::default(),
+        };
         if est.as_ref().is_none_or(|e| e.new_reference) {
             self.reference = Some((frame.index, odom_pose));
             self.chain = chain;

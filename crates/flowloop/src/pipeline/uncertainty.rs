@@ -159,7 +159,8 @@ impl Chain {
         let mut info = Mat7::zeros();
         info.fixed_view_mut::<6, 6>(0, 0)
             .copy_from(&bounded_inverse(&cov6, MIN_VARIANCE, MAX_TANGENT_VARIANCE));
-        let scale = self.log_scale.min(MAX_LOG_SCALE_VARIANCE) + floor[(6, 6)];
+        // `through` keeps `log_scale` at most `MAX_LOG_SCALE_VARIANCE`.
+        let scale = self.log_scale + floor[(6, 6)];
         info[(6, 6)] = 1.0 / scale.max(MIN_VARIANCE);
         info
     }

@@ -55,6 +55,17 @@ fn words(d: &[u8; 32]) -> [u64; 4] {
     [w(0), w(1), w(2), w(3)]
 }
 
+/// The Hamming distance of a descriptor given by its [`words`] to `d`: four 64-bit XOR +
+/// `count_ones`.
+#[inline(always)]
+fn distance(a: &[u64; 4], d: &[u8; 32]) -> u32 {
+    let w = words(d);
+    (a[0] ^ w[0]).count_ones()
+        + (a[1] ^ w[1]).count_ones()
+        + (a[2] ^ w[2]).count_ones()
+        + (a[3] ^ w[3]).count_ones()
+}
+
 /// The best and second-best column of one row, packed (`u32::MAX`: none).
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub(crate) struct RowBest {
@@ -79,11 +90,7 @@ fn scan_row_portable(
         .zip(scratch.iter_mut())
         .enumerate()
     {
-        let w = words(d);
-        let dist = (a[0] ^ w[0]).count_ones()
-            + (a[1] ^ w[1]).count_ones()
-            + (a[2] ^ w[2]).count_ones()
-            + (a[3] ^ w[3]).count_ones();
+        let dist = distance(&a, d);
         *s = pack(dist, j as u32);
         *col = (*col).min(pack(dist, row));
     }
@@ -182,11 +189,7 @@ fn scan_row_avx2(a: &[u8; 32], row: u32, b: &[[u8; 32]], cols: &mut [u32]) -> Ro
     lb.into_iter().chain(ls).for_each(&mut push);
     let aw = words(a);
     for (j, (d, col)) in b.iter().zip(cols.iter_mut()).enumerate().skip(n4) {
-        let w = words(d);
-        let dist = (aw[0] ^ w[0]).count_ones()
-            + (aw[1] ^ w[1]).count_ones()
-            + (aw[2] ^ w[2]).count_ones()
-            + (aw[3] ^ w[3]).count_ones();
+        let dist = distance(&aw, d);
         push(pack(dist, j as u32));
         *col = (*col).min(pack(dist, row));
     }
@@ -298,11 +301,11 @@ mod tests {
         if std::arch::is_x86_feature_detected!("avx2")
             && std::arch::is_x86_feature_detected!("popcnt")
         {
-            paths.push(("avx2", |a, r, b, c, s| {
+            // The AVX2 kernel needs no scratch.
+            paths.push(("avx2", |a, r, b, c, _| {
                 #[allow(unsafe_code)]
                 // SAFETY: both features were detected just above.
                 unsafe {
-                    let _ = s;
                     scan_row_avx2(a, r, b, c)
                 }
             }));
