@@ -551,6 +551,75 @@ fn flow_guided_odometry_tracks_kitti_with_the_classical_accuracy() {
     assert!(prior_ms.is_some_and(|ms| ms > 0.0), "{stages:?}");
 }
 
+/// The flow prior's announced frames (`prefetch`, as `flowloop run` reads its source ahead)
+/// get the flow that unannounced frames get, bit for bit, with two frames in flight; so do
+/// announcements out of order, ahead of the queue's bound, or of a frame that is never
+/// tracked (the prior then matches the frame against the last frame it returned). The flow
+/// comes at the network's input size.
+#[test]
+fn announced_flow_prior_frames_get_the_unannounced_flow() {
+    use flowloop::odometry::{FlowPrior, NetworkFlowPrior};
+    let frames: Vec<_> = KittiSequence::open(&common::shared_data("kitti/00-first100"), 0)
+        .unwrap()
+        .take(6)
+        .map(Result::unwrap)
+        .collect();
+    let cfg = LearnedConfig {
+        input_size: Some([320, 96]),
+        workers: Some(2),
+        ..LearnedConfig::default()
+    };
+    let flows = |order: &[usize]| -> Vec<Option<FlowField>> {
+        let mut prior = NetworkFlowPrior::new(&cfg).unwrap();
+        order
+            .iter()
+            .map(|&i| prior.flow_from_previous(&frames[i]).unwrap())
+            .collect()
+    };
+    let plain = flows(&[0, 1, 2, 3, 4, 5]);
+    assert!(plain[0].is_none());
+    for f in &plain[1..] {
+        let f = f.as_ref().unwrap();
+        assert_eq!((f.width, f.height), (320, 96));
+        assert!(f.data.iter().all(|v| v.is_finite()));
+    }
+    // Every frame announced first (beyond the four the queue takes), then tracked.
+    let mut prior = NetworkFlowPrior::new(&cfg).unwrap();
+    assert_eq!(prior.lookahead(), 2);
+    for f in &frames {
+        prior.prefetch(f);
+    }
+    for (f, want) in frames.iter().zip(&plain) {
+        assert_eq!(
+            &prior.flow_from_previous(f).unwrap(),
+            want,
+            "frame {}",
+            f.index
+        );
+    }
+    // Frame 2 is announced but never tracked, frame 1 is announced out of order (after 2),
+    // frame 4 is announced twice.
+    let skipping = flows(&[0, 1, 3, 4, 5]);
+    let mut prior = NetworkFlowPrior::new(&cfg).unwrap();
+    let mut got = vec![prior.flow_from_previous(&frames[0]).unwrap()];
+    for i in [2, 1] {
+        prior.prefetch(&frames[i]);
+    }
+    got.push(prior.flow_from_previous(&frames[1]).unwrap());
+    for i in [3, 4, 4, 5] {
+        prior.prefetch(&frames[i]);
+    }
+    for i in [3, 4, 5] {
+        got.push(prior.flow_from_previous(&frames[i]).unwrap());
+    }
+    assert_eq!(got, skipping);
+    assert_eq!(skipping[1], plain[1]);
+    assert_ne!(
+        skipping[2], plain[3],
+        "frame 3 is matched against frame 1, not 2"
+    );
+}
+
 /// The shipped `tiny` flow, pinned: held-out synthetic pairs (the trainer's evaluation: 24 VO
 /// pairs on their valid pixels, 24 layered pairs at displacements x0.6, worlds never trained
 /// on) and the two real FlyingChairs pairs, each against zero flow.

@@ -58,6 +58,9 @@ enum Command {
 
 fn main() {
     let cli = Cli::parse();
+    if matches!(cli.command, Command::Run(_)) {
+        one_frame_per_thread();
+    }
     let result: Result<()> = match cli.command {
         Command::Run(a) => run::run(a),
         Command::Synth(a) => synth::run(a),
@@ -77,5 +80,23 @@ fn main() {
     if let Err(e) = result {
         eprintln!("error: {e:#}");
         std::process::exit(1);
+    }
+}
+
+/// `flowloop run`'s network runs one frame per thread (the flow prior's workers), so candle's
+/// element-wise operations run on the calling thread: candle's own process-wide pool would
+/// serialise the workers and spin between operations (28 % of a flow-guided KITTI run's
+/// samples in `perf`). `RAYON_NUM_THREADS` is pinned to the core count, which is rayon's default
+/// anyway, because candle otherwise re-reads `/proc/cpuinfo` for every matrix product. A
+/// variable the user set is kept.
+#[allow(unsafe_code)]
+fn one_frame_per_thread() {
+    let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
+    for (name, value) in [("CANDLE_NUM_THREADS", 1), ("RAYON_NUM_THREADS", cores)] {
+        if std::env::var_os(name).is_none() {
+            // SAFETY: called at the start of `main`, before any other thread exists, so
+            // nothing reads or writes the environment concurrently.
+            unsafe { std::env::set_var(name, value.to_string()) };
+        }
     }
 }

@@ -342,7 +342,29 @@ pub fn run(a: Args) -> Result<()> {
     let start = std::time::Instant::now();
     let mut failure = None;
     let mut signal = 0;
-    for frame in source.take(a.max_frames.unwrap_or(usize::MAX)) {
+    // The source is read up to `lookahead` frames ahead, which the odometry starts on while
+    // it tracks the current frame (the same results, sooner).
+    let mut frames = source.take(a.max_frames.unwrap_or(usize::MAX));
+    let mut ahead = std::collections::VecDeque::new();
+    let mut source_ended = false;
+    loop {
+        while !source_ended && ahead.len() <= slam.lookahead() {
+            match frames.next() {
+                Some(Ok(f)) => {
+                    slam.prefetch(&f);
+                    ahead.push_back(Ok(f));
+                }
+                Some(Err(e)) => {
+                    // Read no further: the frames before it are processed, then it fails.
+                    ahead.push_back(Err(e));
+                    source_ended = true;
+                }
+                None => source_ended = true,
+            }
+        }
+        let Some(frame) = ahead.pop_front() else {
+            break;
+        };
         signal = stop.load(Ordering::Relaxed);
         if signal != 0 {
             break;

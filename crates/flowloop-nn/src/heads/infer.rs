@@ -131,6 +131,11 @@ impl Estimator {
         Ok(self)
     }
 
+    /// The network input size frames are resized to (`None`: padded to multiples of 8).
+    pub fn input_size(&self) -> Option<(u32, u32)> {
+        self.input_size
+    }
+
     /// Runs the network on a dedicated pool of `threads` threads.
     ///
     /// # Errors

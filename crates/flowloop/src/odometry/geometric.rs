@@ -160,11 +160,63 @@ impl Default for GeometricConfig {
 /// `learned`); any dense flow (a ground-truth field in a test, another estimator) can be.
 pub trait FlowPrior: Send {
     /// Called once per frame, in order, before the frame is tracked. Returns the flow
-    /// `previous -> frame` in `frame`'s pixels (`None` for the first frame).
+    /// `previous -> frame` (`None` for the first frame): a field over the whole frame, at the
+    /// frame's size or coarser (the network's input size), its vectors in the field's own
+    /// pixels; the backend scales it to the frame.
     ///
     /// # Errors
     /// [`OdometryError`] naming the frame when the flow cannot be computed.
     fn flow_from_previous(&mut self, frame: &Frame) -> Result<Option<FlowField>, OdometryError>;
+
+    /// A hint that `frame` will be given to [`FlowPrior::flow_from_previous`] after the frames
+    /// given or hinted so far, so that a prior that computes its flow on other threads starts
+    /// on it now (see [`Odometry::prefetch`]). The default ignores it.
+    fn prefetch(&mut self, _frame: &Frame) {}
+
+    /// How many frames ahead [`FlowPrior::prefetch`] is worth calling (0: not at all, the
+    /// default).
+    fn lookahead(&self) -> usize {
+        0
+    }
+}
+
+/// A [`FlowPrior`]'s field, which may be coarser than the frame, read at frame pixels.
+struct ScaledFlow<'a> {
+    flow: &'a FlowField,
+    /// Field pixels per frame pixel, along x and y.
+    scale: [f32; 2],
+    /// The frame's size.
+    size: [f32; 2],
+}
+
+impl<'a> ScaledFlow<'a> {
+    fn new(flow: &'a FlowField, k: &PinholeIntrinsics) -> Self {
+        let size = [k.width as f32, k.height as f32];
+        Self {
+            flow,
+            scale: [flow.width as f32 / size[0], flow.height as f32 / size[1]],
+            size,
+        }
+    }
+
+    /// The displacement at frame pixel `p`, in frame pixels (bilinear, half-pixel centres as
+    /// the network's resampling, clamped to the field); `None` outside the frame or where the
+    /// flow is unknown.
+    fn sample(&self, p: [f32; 2]) -> Option<(f32, f32)> {
+        if !(0.0..self.size[0]).contains(&p[0]) || !(0.0..self.size[1]).contains(&p[1]) {
+            return None;
+        }
+        let [sx, sy] = self.scale;
+        if (sx, sy) == (1.0, 1.0) {
+            return self.flow.sample(p[0], p[1]);
+        }
+        let at = |x: f32, s: f32, n: usize| ((x + 0.5) * s - 0.5).clamp(0.0, (n - 1) as f32);
+        let (u, v) = self.flow.sample(
+            at(p[0], sx, self.flow.width),
+            at(p[1], sy, self.flow.height),
+        )?;
+        Some((u / sx, v / sy))
+    }
 }
 
 #[derive(Clone, Copy, Debug)]
@@ -558,6 +610,16 @@ impl Odometry for GeometricOdometry {
         }
     }
 
+    fn prefetch(&mut self, frame: &Frame) {
+        if let Some(p) = self.prior.as_mut() {
+            p.prefetch(frame);
+        }
+    }
+
+    fn lookahead(&self) -> usize {
+        self.prior.as_ref().map_or(0, |p| p.lookahead())
+    }
+
     fn stage_ms(&self) -> Vec<(&'static str, f64)> {
         // The flow prior's stage only where there is one.
         STAGES
@@ -602,23 +664,21 @@ impl Odometry for GeometricOdometry {
             .as_ref()
             .map(|_| self.tracks.iter().map(|t| (t.id, t.last)).collect());
         if let Some(flow) = &prior {
-            if (flow.width, flow.height) != (k.width as usize, k.height as usize) {
+            if flow.width == 0 || flow.height == 0 {
                 return Err(OdometryError::BadFrame {
                     index: frame.index,
-                    message: format!(
-                        "the flow prior is {}x{}, the frame {}x{}",
-                        flow.width, flow.height, k.width, k.height
-                    ),
+                    message: "the flow prior is empty".into(),
                 });
             }
+            let scaled = ScaledFlow::new(flow, &k);
             for t in &mut self.tracks {
-                if let Some((u, v)) = flow.sample(t.last[0], t.last[1]) {
+                if let Some((u, v)) = scaled.sample(t.last) {
                     t.last = [t.last[0] + u, t.last[1] + v];
                 }
             }
             // A flow track lives on the prior alone: it ends where the flow is unknown.
             self.flow_tracks
-                .retain_mut(|t| match flow.sample(t.last[0], t.last[1]) {
+                .retain_mut(|t| match scaled.sample(t.last) {
                     Some((u, v)) => {
                         t.last = [t.last[0] + u, t.last[1] + v];
                         true

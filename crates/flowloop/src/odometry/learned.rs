@@ -27,13 +27,14 @@ use super::{
     Correspondence, GeometricConfig, GeometricOdometry, Odometry, OdometryError, OdometryEstimate,
     ScaleSource, TwoViewParams, relative_pose_5pt,
 };
-use crate::flow::FlowError;
 use crate::formats::FlowField;
 use crate::geometry::{Mat6, PinholeIntrinsics, Se3, Vec6};
 use crate::heads::{EncodedFrame, Estimator, PairEstimate};
-use crate::input::Frame;
+use crate::input::{Frame, FrameImage};
 use candle_core::Device;
+use std::collections::VecDeque;
 use std::path::{Path, PathBuf};
+use std::sync::{Arc, Condvar, Mutex, mpsc};
 
 /// The shipped `tiny` weights (see `weights/tiny.provenance.md`).
 pub static TINY_WEIGHTS: &[u8] = include_bytes!("../../../../weights/tiny.safetensors");
@@ -71,11 +72,13 @@ pub struct LearnedConfig {
     pub input_size: Option<[u32; 2]>,
     /// Decoder iterations (`None`: the preset's).
     pub iters: Option<usize>,
-    /// Threads of the network's own pool (`None`: one per core). On KITTI 00 at 640x192 the
-    /// flow-guided backend's network takes 158 ms per frame in its own pool of 2 threads, 173
-    /// ms with 1, and 200 ms in the global rayon pool that it shared with the tracking before
-    /// (the same flow, bit for bit: 5.3, 4.8 and 4.3 frames/s).
+    /// Threads of the network's own pool (`None`: one per core; for
+    /// [`PoseSource::GuidedTracks`], the threads of each of its `workers`, `None`: 1).
     pub threads: Option<usize>,
+    /// Frames in flight of [`PoseSource::GuidedTracks`]'s network ([`NetworkFlowPrior`]), each
+    /// on a thread of its own (`None`: one per core). Frames announced ahead
+    /// ([`Odometry::prefetch`]) are encoded and matched while the current one is tracked.
+    pub workers: Option<usize>,
     /// Pose from the head or from the flow.
     pub pose_source: PoseSource,
     /// Grid spacing of the flow samples for [`PoseSource::FlowEssential`], pixels of the frame.
@@ -105,6 +108,7 @@ impl Default for LearnedConfig {
             input_size: None,
             iters: None,
             threads: None,
+            workers: None,
             pose_source: PoseSource::GuidedTracks,
             sample_stride: 8,
             ransac_threshold_px: 1.0,
@@ -150,6 +154,16 @@ impl std::fmt::Debug for LearnedOdometry {
 /// The network of `cfg` (its weights, or the embedded `tiny` ones) on the CPU, with its
 /// iterations, input size and threads.
 fn estimator(cfg: &LearnedConfig) -> Result<Estimator, OdometryError> {
+    let threads = cfg
+        .threads
+        .unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()));
+    network(cfg)?
+        .with_threads(threads)
+        .map_err(|e| net_err(0, e))
+}
+
+/// [`estimator`] without a pool of its own: it runs on the caller's.
+fn network(cfg: &LearnedConfig) -> Result<Estimator, OdometryError> {
     let dev = Device::Cpu;
     let net = match &cfg.weights {
         Some(p) => crate::heads::DualTaskNet::load(p, None, &dev),
@@ -168,10 +182,6 @@ fn estimator(cfg: &LearnedConfig) -> Result<Estimator, OdometryError> {
     if let Some([w, h]) = cfg.input_size {
         est = est.with_input_size(w, h).map_err(|e| net_err(0, e))?;
     }
-    let threads = cfg
-        .threads
-        .unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()));
-    est = est.with_threads(threads).map_err(|e| net_err(0, e))?;
     Ok(est)
 }
 
@@ -203,60 +213,288 @@ pub fn learned_odometry(
 /// [`GeometricOdometry`](super::GeometricOdometry) ([`PoseSource::GuidedTracks`]). Each frame
 /// goes through the encoder once, and the pose and place heads do not run
 /// ([`Estimator::flow_encoded`]).
+///
+/// The network runs on [`LearnedConfig::workers`] threads of its own, one frame per thread.
+/// Frames announced with [`FlowPrior::prefetch`] (by [`Odometry::prefetch`] and
+/// `Slam::prefetch`, e.g. `flowloop run` reading its source ahead) start as soon as they are
+/// announced, so the flow of the next frames is computed while the current one is tracked, and
+/// several frames are encoded and matched at once. A frame that was not announced is computed
+/// when it is tracked; the flow is the same either way.
 pub struct NetworkFlowPrior {
-    estimator: Estimator,
-    previous: Option<EncodedFrame>,
+    /// Jobs for the workers (`None` once dropped, which ends them).
+    jobs: Option<mpsc::Sender<Job>>,
+    workers: Vec<std::thread::JoinHandle<()>>,
+    /// Announced frames in order: index, their encoding's slot and the flow's receiver.
+    pending: VecDeque<(usize, Arc<EncodedSlot>, mpsc::Receiver<FlowResult>)>,
+    /// The slot of the last frame sent to the workers: the next job's first frame.
+    tail: Option<Arc<EncodedSlot>>,
+    /// The index and slot of the last frame whose flow was returned.
+    served: Option<(usize, Arc<EncodedSlot>)>,
+}
+
+/// The flow of a job (`None` for a first frame), or the error text naming the stage.
+type FlowResult = Result<Option<FlowField>, String>;
+
+/// One frame for the workers: encode it and match it against the previous frame's encoding.
+struct Job {
+    frame: Frame,
+    slot: Arc<EncodedSlot>,
+    previous: Option<Arc<EncodedSlot>>,
+    reply: mpsc::Sender<FlowResult>,
+}
+
+/// A frame's encoding, filled by the worker that encodes it and awaited by the worker that
+/// matches the next frame against it.
+#[derive(Default)]
+struct EncodedSlot {
+    value: Mutex<Option<Result<Arc<EncodedFrame>, String>>>,
+    ready: Condvar,
+}
+
+impl EncodedSlot {
+    fn set(&self, value: Result<Arc<EncodedFrame>, String>) {
+        let mut v = self
+            .value
+            .lock()
+            .unwrap_or_else(std::sync::PoisonError::into_inner);
+        if v.is_none() {
+            *v = Some(value);
+        }
+        self.ready.notify_all();
+    }
+
+    fn wait(&self) -> Result<Arc<EncodedFrame>, String> {
+        let mut v = self
+            .value
+            .lock()
+            .unwrap_or_else(std::sync::PoisonError::into_inner);
+        loop {
+            if let Some(r) = v.as_ref() {
+                return r.clone();
+            }
+            v = self
+                .ready
+                .wait(v)
+                .unwrap_or_else(std::sync::PoisonError::into_inner);
+        }
+    }
+}
+
+/// Fills a job's slot with an error if the job ends without filling it (a panic), so that the
+/// job waiting for it does not wait forever.
+struct SlotGuard(Arc<EncodedSlot>);
+
+impl Drop for SlotGuard {
+    fn drop(&mut self) {
+        self.0.set(Err("the encoding thread panicked".into()));
+    }
 }
 
 impl std::fmt::Debug for NetworkFlowPrior {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         f.debug_struct("NetworkFlowPrior")
-            .field("estimator", &self.estimator)
+            .field("workers", &self.workers.len())
+            .field("pending", &self.pending.len())
             .finish()
     }
 }
 
 impl NetworkFlowPrior {
-    /// The prior of `cfg`'s network (`weights`, `iters`, `input_size` and `threads`; the other
-    /// fields are the pose's, not the flow's).
+    /// The prior of `cfg`'s network (`weights`, `iters`, `input_size`, `workers` and
+    /// `threads`; the other fields are the pose's, not the flow's).
     ///
     /// # Errors
-    /// [`OdometryError::Network`] (index 0) for unreadable or mismatched weights or an invalid
-    /// input size.
+    /// [`OdometryError::Network`] (index 0) for unreadable or mismatched weights, an invalid
+    /// input size or a thread that cannot be started.
     pub fn new(cfg: &LearnedConfig) -> Result<Self, OdometryError> {
-        Ok(Self::from_estimator(estimator(cfg)?))
+        let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
+        let workers = cfg.workers.unwrap_or(cores).max(1);
+        // Each worker runs its frames on a pool of its own (the `tiny` network's operations
+        // are too small to gain from threads inside one frame).
+        let estimator = Arc::new(network(cfg)?);
+        Self::with_workers(estimator, workers, cfg.threads.unwrap_or(1))
     }
 
-    /// The prior of an existing estimator.
-    pub fn from_estimator(estimator: Estimator) -> Self {
-        Self {
-            estimator,
-            previous: None,
+    /// The prior of an existing estimator, on `workers` threads each running the network on a
+    /// pool of `threads` threads (the estimator's own pool, if it has one, is used instead).
+    ///
+    /// # Errors
+    /// [`OdometryError::Network`] (index 0) when a thread cannot be started.
+    pub fn from_estimator(
+        estimator: Estimator,
+        workers: usize,
+        threads: usize,
+    ) -> Result<Self, OdometryError> {
+        Self::with_workers(Arc::new(estimator), workers.max(1), threads)
+    }
+
+    fn with_workers(
+        estimator: Arc<Estimator>,
+        workers: usize,
+        threads: usize,
+    ) -> Result<Self, OdometryError> {
+        let (tx, rx) = mpsc::channel::<Job>();
+        let rx = Arc::new(Mutex::new(rx));
+        let spawn_err = |e: &dyn std::fmt::Display| OdometryError::Network {
+            index: 0,
+            message: format!("cannot start the flow prior's threads: {e}"),
+        };
+        let mut handles = Vec::with_capacity(workers);
+        for i in 0..workers {
+            let pool = rayon::ThreadPoolBuilder::new()
+                .num_threads(threads.max(1))
+                .thread_name(move |t| format!("flow-prior-{i}.{t}"))
+                .build()
+                .map_err(|e| spawn_err(&e))?;
+            let (est, rx) = (Arc::clone(&estimator), Arc::clone(&rx));
+            let handle = std::thread::Builder::new()
+                .name(format!("flow-prior-{i}"))
+                .spawn(move || work(&est, &pool, &rx))
+                .map_err(|e| spawn_err(&e))?;
+            handles.push(handle);
+        }
+        Ok(Self {
+            jobs: Some(tx),
+            workers: handles,
+            pending: VecDeque::new(),
+            tail: None,
+            served: None,
+        })
+    }
+
+    /// Sends `frame` to the workers after the last frame sent, and queues its result.
+    fn submit(&mut self, frame: &Frame) -> Result<(), OdometryError> {
+        let slot = Arc::new(EncodedSlot::default());
+        let (reply, result) = mpsc::channel();
+        let job = Job {
+            frame: frame.clone(),
+            slot: Arc::clone(&slot),
+            previous: self.tail.replace(Arc::clone(&slot)),
+            reply,
+        };
+        let sent = self.jobs.as_ref().is_some_and(|j| j.send(job).is_ok());
+        if !sent {
+            return Err(net_err(
+                frame.index,
+                "the flow prior's threads have stopped",
+            ));
+        }
+        self.pending.push_back((frame.index, slot, result));
+        Ok(())
+    }
+}
+
+/// A worker: takes the next job, encodes its frame and matches it against the previous one.
+fn work(est: &Estimator, pool: &rayon::ThreadPool, jobs: &Mutex<mpsc::Receiver<Job>>) {
+    loop {
+        let job = {
+            let Ok(rx) = jobs.lock() else { return };
+            match rx.recv() {
+                Ok(job) => job,
+                Err(_) => return,
+            }
+        };
+        let Job {
+            frame,
+            slot,
+            previous,
+            reply,
+        } = job;
+        let guard = SlotGuard(slot);
+        let result = pool.install(|| {
+            let (image, camera) = network_input(est, &frame);
+            let encoded = est
+                .encode(&image, &camera)
+                .map(Arc::new)
+                .map_err(|e| format!("encoder: {e}"));
+            guard.0.set(encoded.clone());
+            let Some(previous) = previous else {
+                return encoded.map(|_| None);
+            };
+            let a = previous
+                .wait()
+                .map_err(|e| format!("previous frame: {e}"))?;
+            let b = encoded?;
+            est.flow_encoded(&a, &b)
+                .map(Some)
+                .map_err(|e| format!("flow: {e}"))
+        });
+        drop(guard);
+        // The receiver is gone when the frame's result is no longer wanted.
+        let _ = reply.send(result);
+    }
+}
+
+/// `frame` as the network's RGB input with its camera: resized to the estimator's input size,
+/// if it has one, before a grey frame is expanded to RGB (the same pixels as resizing the
+/// expanded image, at a third of the work). The flow then comes at the input size, which the
+/// geometric backend reads at its frame's pixels; resampling it to the frame would cost more
+/// than the few thousand points it is read at.
+fn network_input(est: &Estimator, frame: &Frame) -> (image::RgbImage, PinholeIntrinsics) {
+    use image::imageops::{FilterType, resize};
+    let size = (frame.image.width(), frame.image.height());
+    match est.input_size() {
+        Some((w, h)) if (w, h) != size => {
+            let image = match &frame.image {
+                FrameImage::Gray(g) => {
+                    image::DynamicImage::ImageLuma8(resize(g, w, h, FilterType::Triangle)).to_rgb8()
+                }
+                FrameImage::Rgb(c) => resize(c, w, h, FilterType::Triangle),
+            };
+            (image, frame.intrinsics.resized(w, h))
+        }
+        _ => (frame.image.to_rgb(), frame.intrinsics),
+    }
+}
+
+impl Drop for NetworkFlowPrior {
+    fn drop(&mut self) {
+        self.jobs = None;
+        self.pending.clear();
+        for h in self.workers.drain(..) {
+            let _ = h.join();
         }
     }
 }
 
 impl super::FlowPrior for NetworkFlowPrior {
     fn flow_from_previous(&mut self, frame: &Frame) -> Result<Option<FlowField>, OdometryError> {
-        let image = frame.image.to_rgb();
-        let encoded = self
-            .estimator
-            .encode(&image, &frame.intrinsics)
-            .map_err(|e| net_err(frame.index, e))?;
-        let flow = match self.previous.as_ref() {
-            Some(prev) => Some(
-                self.estimator
-                    .flow_encoded(prev, &encoded)
-                    .map_err(|e| net_err(frame.index, e))?,
-            ),
-            None => None,
+        if self.pending.front().is_none_or(|p| p.0 != frame.index) {
+            // Not announced, or out of the announced order: what was announced is dropped,
+            // and the frame is matched against the last frame returned.
+            self.pending.clear();
+            self.tail = self.served.as_ref().map(|s| Arc::clone(&s.1));
+            self.submit(frame)?;
+        }
+        let Some((_, slot, result)) = self.pending.pop_front() else {
+            return Err(net_err(frame.index, "no flow was queued for the frame"));
         };
-        self.previous = Some(encoded);
-        Ok(flow)
+        self.served = Some((frame.index, slot));
+        match result.recv() {
+            Ok(flow) => flow.map_err(|e| net_err(frame.index, e)),
+            Err(_) => Err(net_err(frame.index, "a flow prior thread panicked")),
+        }
+    }
+
+    fn prefetch(&mut self, frame: &Frame) {
+        let last = self
+            .pending
+            .back()
+            .map(|p| p.0)
+            .or(self.served.as_ref().map(|s| s.0));
+        let ordered = last.is_none_or(|i| frame.index > i);
+        if ordered && self.pending.len() < 2 * self.workers.len() {
+            // A failure to send is reported when the frame is tracked.
+            let _ = self.submit(frame);
+        }
+    }
+
+    fn lookahead(&self) -> usize {
+        self.workers.len()
     }
 }
 
-fn net_err(index: usize, e: FlowError) -> OdometryError {
+fn net_err(index: usize, e: impl std::fmt::Display) -> OdometryError {
     OdometryError::Network {
         index,
         message: e.to_string(),

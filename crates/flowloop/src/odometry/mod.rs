@@ -135,6 +135,19 @@ pub trait Odometry: Send {
     /// but estimates with [`ScaleSource::None`] and low information.
     fn track(&mut self, frame: &Frame) -> Result<Option<OdometryEstimate>, OdometryError>;
 
+    /// A hint that `frame` will be tracked after the frames tracked or hinted so far. A backend
+    /// that runs part of its work on other threads (the network of the flow-guided backend,
+    /// feature `learned`) starts on it now, so that it overlaps the tracking of the frames
+    /// before it. Hints are only hints: a frame that is tracked without one, or out of the
+    /// hinted order, is processed as if there had been none. The default ignores them.
+    fn prefetch(&mut self, _frame: &Frame) {}
+
+    /// How many frames ahead of the one being tracked [`Odometry::prefetch`] pays off (0: it
+    /// does nothing, the default).
+    fn lookahead(&self) -> usize {
+        0
+    }
+
     /// Time spent in each stage of the backend since it was created, in milliseconds, in
     /// pipeline order (for profiles and benchmarks; empty for backends that do not time their
     /// stages).

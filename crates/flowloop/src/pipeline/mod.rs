@@ -517,6 +517,22 @@ impl Slam {
         self.odometry.name()
     }
 
+    /// Announces that `frame` will be processed after the frames processed or announced so
+    /// far, so that the odometry starts on it in the background ([`Odometry::prefetch`]: the
+    /// flow-guided backend's network runs on the next frames while the current one is
+    /// tracked). A caller that has frames ahead, e.g. a file source, announces up to
+    /// [`Slam::lookahead`] of them before each [`Slam::process`]; the results are the same
+    /// with or without announcements.
+    pub fn prefetch(&mut self, frame: &Frame) {
+        self.odometry.prefetch(frame);
+    }
+
+    /// How many frames ahead of the next [`Slam::process`] are worth announcing with
+    /// [`Slam::prefetch`] (0 for a backend that does nothing with them).
+    pub fn lookahead(&self) -> usize {
+        self.odometry.lookahead()
+    }
+
     /// Number of keyframes so far.
     pub fn keyframe_count(&self) -> usize {
         self.keyframes.len()
