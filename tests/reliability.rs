@@ -252,6 +252,56 @@ fn a_run_held_at_the_first_pose_is_evaluated_unaligned() {
     );
 }
 
+/// `flowloop run` reads its source ahead when the odometry uses it (the flow-guided backend's
+/// network starts on the next frames while the current one is tracked). A corrupt image two
+/// frames ahead still fails the run at its own turn, naming the file, after the frames before
+/// it were processed and written: the same as the geometric backend, which reads nothing ahead.
+#[test]
+fn a_corrupt_frame_read_ahead_fails_at_its_turn_and_keeps_the_frames_before_it() {
+    let src = common::shared_data("kitti/00-first100");
+    let dir = tempfile::tempdir().unwrap();
+    let seq = dir.path().join("seq");
+    std::fs::create_dir_all(seq.join("image_0")).unwrap();
+    for i in 0..8 {
+        let name = format!("image_0/{i:06}.png");
+        std::fs::copy(src.join(&name), seq.join(&name)).unwrap();
+    }
+    for f in ["calib.txt", "times.txt", "poses.txt"] {
+        std::fs::copy(src.join(f), seq.join(f)).unwrap();
+    }
+    let bad = seq.join("image_0/000005.png");
+    let bytes = std::fs::read(&bad).unwrap();
+    std::fs::write(&bad, &bytes[..bytes.len() / 3]).unwrap();
+    std::fs::write(
+        dir.path().join("learned.toml"),
+        "[learned]\ninput_size = [320, 96]\nworkers = 2\n",
+    )
+    .unwrap();
+    for (odometry, config) in [("geometric", None), ("learned", Some("learned.toml"))] {
+        let out_file = format!("{odometry}.txt");
+        let mut args = vec![
+            "run",
+            "kitti",
+            "seq",
+            "--odometry",
+            odometry,
+            "--loop-closure",
+            "none",
+            "--out",
+            &out_file,
+        ];
+        if let Some(c) = config {
+            args.extend(["--config", c]);
+        }
+        let out = flowloop(dir.path(), &args);
+        let err = text(&out.stderr);
+        assert!(!out.status.success(), "{odometry}: {err}");
+        assert!(err.contains("000005.png"), "{odometry}: {err}");
+        let poses = read_kitti_poses(&dir.path().join(&out_file)).unwrap();
+        assert_eq!(poses.len(), 5, "{odometry}: frames 0-4 are kept");
+    }
+}
+
 /// The degenerate command (3.9 m per frame at 320x240, beyond what the LK pyramid
 /// reaches on many frames): it must not abort in Umeyama, must say on how many frames the
 /// tracking was lost, and must not end with a constant trajectory. Before the odometry restarted
