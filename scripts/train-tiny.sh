@@ -13,6 +13,8 @@
 #   b  flow on VO pairs too: valid pixels only (occluded / out of view dropped), ground truth
 #      beyond 64 px dropped, per-pair normalised loss; half layered pairs so A is not forgotten;
 #      starts from phase A2's weights
+#   d  finer flow at FlyingChairs-like sizes: phase B's mixture (VO + layered pairs), every
+#      second step at 320x240, a lower learning rate; starts from phase B's weights
 #   c  pose and place heads alone: the pose + place losses with detached head inputs and the
 #      flow loss off, so the backbone keeps phase B's flow; starts from phase B
 #
@@ -28,8 +30,8 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
-phase="${1:?usage: scripts/train-tiny.sh a|a2|b|c STEPS [flags]}"
-steps="${2:?usage: scripts/train-tiny.sh a|a2|b|c STEPS [flags]}"
+phase="${1:?usage: scripts/train-tiny.sh a|a2|b|d|c STEPS [flags]}"
+steps="${2:?usage: scripts/train-tiny.sh a|a2|b|d|c STEPS [flags]}"
 shift 2
 
 if [ -z "${DEVICE:-}" ]; then
@@ -77,6 +79,12 @@ case "$phase" in
       --normalised-flow-loss --places 0 --loss-weights 1,0,0 --isolate-heads --grayscale 0.3
       "${photos[@]}")
     ;;
+  d)
+    prev="$dir/phase-b.safetensors"
+    recipe=(--lr 2e-4 --warmup 100 --batch 2 --layered 2 --layered-scale 0.6 --layered-bank 512 --max-flow 64
+      --sizes 160x120,320x240 --normalised-flow-loss --places 0 --loss-weights 1,0,0 --isolate-heads
+      --grayscale 0.3 "${photos[@]}")
+    ;;
   c)
     # The heads alone: the flow loss is off and the heads' inputs are detached, so the backbone
     # (phase B's flow) does not change. A first phase C with the flow loss on (weight 1,
@@ -87,7 +95,7 @@ case "$phase" in
       --loss-weights 0,1,1 --isolate-heads --grayscale 0.3 --eval-flo "$data/flow/flyingchairs")
     ;;
   *)
-    echo "unknown phase '$phase' (a, a2, b or c)" >&2
+    echo "unknown phase '$phase' (a, a2, b, d or c)" >&2
     exit 2
     ;;
 esac
