@@ -215,7 +215,7 @@ pub fn learned_odometry(
 /// ([`Estimator::flow_encoded`]).
 ///
 /// The network runs on [`LearnedConfig::workers`] threads of its own, one frame per thread.
-/// Frames announced with [`FlowPrior::prefetch`] (by [`Odometry::prefetch`] and
+/// Frames announced with [`FlowPrior::prefetch`](super::FlowPrior::prefetch) (by [`Odometry::prefetch`] and
 /// `Slam::prefetch`, e.g. `flowloop run` reading its source ahead) start as soon as they are
 /// announced, so the flow of the next frames is computed while the current one is tracked, and
 /// several frames are encoded and matched at once. A frame that was not announced is computed
