@@ -14,7 +14,8 @@
 #      beyond 64 px dropped, per-pair normalised loss; half layered pairs so A is not forgotten;
 #      starts from phase A2's weights
 #   d  finer flow at FlyingChairs-like sizes: phase B's mixture (VO + layered pairs), every
-#      second step at 320x240, a lower learning rate; starts from phase B's weights
+#      second step at 320x240, a lower learning rate; starts from phase B's weights. Stopped
+#      at step 1500: it loses the large displacements (weights/train/README.md)
 #   c  pose and place heads alone: the pose + place losses with detached head inputs and the
 #      flow loss off, so the backbone keeps phase B's flow; starts from phase B
 #
