@@ -16,6 +16,9 @@
 #   d  finer flow at FlyingChairs-like sizes: phase B's mixture (VO + layered pairs), every
 #      second step at 320x240, a lower learning rate; starts from phase B's weights. Stopped
 #      at step 1500: it loses the large displacements (weights/train/README.md)
+#   e  phase D with the large displacements kept: layered pairs at phase A2's full ranges,
+#      VO ground truth up to 128 px, every second step at 320x240; starts from phase B's
+#      weights (judge it on the `fast` route too, weights/train/README.md)
 #   c  pose and place heads alone: the pose + place losses with detached head inputs and the
 #      flow loss off, so the backbone keeps phase B's flow; starts from phase B
 #
@@ -31,8 +34,8 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
-phase="${1:?usage: scripts/train-tiny.sh a|a2|b|d|c STEPS [flags]}"
-steps="${2:?usage: scripts/train-tiny.sh a|a2|b|d|c STEPS [flags]}"
+phase="${1:?usage: scripts/train-tiny.sh a|a2|b|d|e|c STEPS [flags]}"
+steps="${2:?usage: scripts/train-tiny.sh a|a2|b|d|e|c STEPS [flags]}"
 shift 2
 
 if [ -z "${DEVICE:-}" ]; then
@@ -86,6 +89,12 @@ case "$phase" in
       --sizes 160x120,320x240 --normalised-flow-loss --places 0 --loss-weights 1,0,0 --isolate-heads
       --grayscale 0.3 "${photos[@]}")
     ;;
+  e)
+    prev="$dir/phase-b.safetensors"
+    recipe=(--lr 2e-4 --warmup 100 --batch 2 --layered 2 --layered-scale 1.0 --layered-bank 512 --max-flow 128
+      --sizes 160x120,320x240 --normalised-flow-loss --places 0 --loss-weights 1,0,0 --isolate-heads
+      --grayscale 0.3 "${photos[@]}")
+    ;;
   c)
     # The heads alone: the flow loss is off and the heads' inputs are detached, so the backbone
     # (phase B's flow) does not change. A first phase C with the flow loss on (weight 1,
@@ -96,7 +105,7 @@ case "$phase" in
       --loss-weights 0,1,1 --isolate-heads --grayscale 0.3 --eval-flo "$data/flow/flyingchairs")
     ;;
   *)
-    echo "unknown phase '$phase' (a, a2, b, d or c)" >&2
+    echo "unknown phase '$phase' (a, a2, b, d, e or c)" >&2
     exit 2
     ;;
 esac
