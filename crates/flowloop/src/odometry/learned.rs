@@ -232,6 +232,10 @@ pub struct NetworkFlowPrior {
     served: Option<(usize, Arc<EncodedSlot>)>,
 }
 
+/// Announced frames queued per worker at most; later announcements are ignored (a frame
+/// beyond the queue is computed when it is tracked).
+const ANNOUNCED_PER_WORKER: usize = 2;
+
 /// The flow of a job (`None` for a first frame), or the error text naming the stage.
 type FlowResult = Result<Option<FlowField>, String>;
 
@@ -483,7 +487,7 @@ impl super::FlowPrior for NetworkFlowPrior {
             .map(|p| p.0)
             .or(self.served.as_ref().map(|s| s.0));
         let ordered = last.is_none_or(|i| frame.index > i);
-        if ordered && self.pending.len() < 2 * self.workers.len() {
+        if ordered && self.pending.len() < ANNOUNCED_PER_WORKER * self.workers.len() {
             // A failure to send is reported when the frame is tracked.
             let _ = self.submit(frame);
         }
