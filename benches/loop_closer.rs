@@ -13,6 +13,7 @@
 //! `cargo bench --bench loop_closer` (`LOOP_CLOSER_N=1000` for a smaller database).
 
 use flowloop::geometry::Se3;
+use flowloop::pipeline::{FrameIndex, KeyframeId};
 use flowloop::place_recognition::{
     CloserTimings, DescriptorLoopCloser, KeyframeInfo, LoopCloser, LoopCloserParams, LoopReport,
 };
@@ -24,8 +25,8 @@ const KEYFRAME_EVERY: usize = 3;
 
 fn info(id: usize, frame_index: usize, timestamp: f64, world_from_cam: Se3) -> KeyframeInfo {
     KeyframeInfo {
-        id,
-        frame_index,
+        id: KeyframeId(id),
+        frame_index: FrameIndex(frame_index),
         timestamp,
         world_from_cam,
         local_scale: 1.0,
@@ -63,7 +64,7 @@ fn main() -> anyhow::Result<()> {
                 break;
             }
             let d = closer.database().descriptor(id).map(<[f32]>::to_vec);
-            let (Some(d), Some(features)) = (d, closer.features(id).cloned()) else {
+            let (Some(d), Some(features)) = (d, closer.features(KeyframeId(id)).cloned()) else {
                 continue;
             };
             let t = ts - (copies - c) as f64 * period;

@@ -418,11 +418,11 @@ fn learned_on_kitti(pose_source: PoseSource) -> Vec<(flowloop::odometry::Odometr
     let mut out = Vec::new();
     for f in seq.take(3) {
         let f = f.unwrap();
-        let i = f.index;
+        let i = f.index.get();
         match odo.track(&f).unwrap() {
             None => assert_eq!(i, 0, "only the first frame has no estimate"),
             Some(e) => {
-                let g = gt[e.reference].inverse() * gt[i];
+                let g = gt[e.reference.get()].inverse() * gt[i];
                 out.push((e, g));
             }
         }
@@ -459,7 +459,7 @@ fn learned_odometry_on_three_kitti_frames_is_finite_and_within_measured_bounds()
             eprintln!(
                 "{source:?}: frame {} parallax {:.2} px, inliers {}, rotation error {rot_err:.3} deg, \
                  direction error {dir_err:.2} deg",
-                e.reference + 1,
+                e.reference.next(),
                 e.parallax_px,
                 e.inliers
             );
@@ -511,7 +511,7 @@ fn flow_guided_odometry_tracks_kitti_with_the_classical_accuracy() {
     let (mut measured, mut constant_speed) = (0, 0);
     for f in seq.take(10) {
         let f = f.unwrap();
-        let i = f.index;
+        let i = f.index.get();
         let Some(e) = odo.track(&f).unwrap() else {
             assert_eq!(i, 0, "only the first frame has no estimate");
             continue;
@@ -520,13 +520,13 @@ fn flow_guided_odometry_tracks_kitti_with_the_classical_accuracy() {
             continue;
         }
         measured += 1;
-        let g = gt[e.reference].inverse() * gt[i];
+        let g = gt[e.reference.get()].inverse() * gt[i];
         let rot_err = (e.ref_from_cur.rotation.inverse() * g.rotation)
             .angle()
             .to_degrees();
         // A reference is kept for a few frames (GeometricConfig::reference_parallax): the bound
         // grows with the frames since it.
-        let bound = 0.3f64.max(0.25 * (i - e.reference) as f64);
+        let bound = 0.3f64.max(0.25 * (i - e.reference.get()) as f64);
         eprintln!(
             "frame {i} (reference {}): rotation error {rot_err:.3} deg, {:?}, {} inliers",
             e.reference, e.scale, e.inliers

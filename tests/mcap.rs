@@ -10,8 +10,8 @@ use common::{shared_data, tempdir};
 use flowloop::formats::{read_kitti_poses, ros2};
 use flowloop::geometry::{PinholeIntrinsics, Se3, Sim3, Trajectory, Vec3, Vec6};
 use flowloop::input::{
-    FrameImage, FrameSource, GroundTruthTopic, InputError, KittiSequence, McapInfo, McapOptions,
-    McapSource, PoseTopicReader, read_pose_topic,
+    FrameImage, FrameIndex, FrameSource, GroundTruthTopic, InputError, KittiSequence, McapInfo,
+    McapOptions, McapSource, PoseTopicReader, read_pose_topic,
 };
 use flowloop::output::{LoopClosureEvent, McapResultWriter, McapWriterOptions};
 use std::collections::BTreeMap;
@@ -112,8 +112,8 @@ fn kitti_bag_equals_the_kitti_pngs_intrinsics_and_poses() {
         // The bag stores the quaternion of poses.txt's R; KITTI's R is orthonormal to ~2e-7
         // (README of the bag), so 1e-6 on every matrix entry.
         let p = g.world_from_cam.expect("ground truth attached");
-        assert_pose_close(&p, &gt[g.index], 1e-6, &format!("frame {}", g.index));
-        assert_eq!(p.translation, gt[g.index].translation);
+        assert_pose_close(&p, &gt[g.index.get()], 1e-6, &format!("frame {}", g.index));
+        assert_eq!(p.translation, gt[g.index.get()].translation);
     }
     // The topic given explicitly reads the same frames.
     let explicit = McapSource::open(&bag, Some("/camera/image_raw")).unwrap();
@@ -382,8 +382,8 @@ fn kitti_ground_truth() -> Trajectory {
 fn loop_event(i: usize) -> LoopClosureEvent {
     LoopClosureEvent {
         stamp: 9.0 + i as f64,
-        query_index: 90 + i,
-        match_index: 3 + i,
+        query_index: FrameIndex(90 + i),
+        match_index: FrameIndex(3 + i),
         match_stamp: 0.25,
         match_from_query: Sim3::new(
             Se3::exp(&Vec6::new(0.1, -0.2, 0.3, 0.01, 0.02, -0.03)).rotation,
@@ -818,7 +818,7 @@ fn big_endian_bgr_images_with_row_padding_and_a_bad_message() {
             continue;
         }
         let f = item.as_ref().unwrap();
-        assert_eq!(f.index, i);
+        assert_eq!(f.index.get(), i);
         let FrameImage::Rgb(img) = &f.image else {
             panic!("expected rgb")
         };

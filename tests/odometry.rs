@@ -26,7 +26,7 @@ fn run(frames: usize, cfg: GeometricConfig) -> (Vec<Se3>, Vec<Se3>, usize) {
                 if e.scale != ScaleSource::None {
                     measured += 1;
                 }
-                let w = est[e.reference] * e.ref_from_cur;
+                let w = est[e.reference.get()] * e.ref_from_cur;
                 est.push(w);
             }
         }
@@ -200,7 +200,7 @@ fn chain<E: std::fmt::Debug>(
         gt.push(frame.world_from_cam.unwrap());
         let w = match odo.track(&frame).unwrap() {
             None => gt[0],
-            Some(e) => est[e.reference] * e.ref_from_cur,
+            Some(e) => est[e.reference.get()] * e.ref_from_cur,
         };
         est.push(w);
     }

@@ -3,11 +3,11 @@
 #![allow(clippy::unwrap_used, clippy::expect_used)]
 
 use flowloop::geometry::{Mat6, PinholeIntrinsics, Se3, Vec3, Vec6};
-use flowloop::input::{Frame, FrameImage};
+use flowloop::input::{Frame, FrameImage, FrameIndex};
 use flowloop::odometry::{Odometry, OdometryError, OdometryEstimate, ScaleSource};
 use flowloop::pipeline::{
-    KeyframePolicy, LoopClosingThread, LoopClosureKind, PipelineError, Slam, SlamBuilder,
-    SlamConfig,
+    KeyframeId, KeyframePolicy, LoopClosingThread, LoopClosureKind, PipelineError, Slam,
+    SlamBuilder, SlamConfig,
 };
 
 fn assert_send<T: Send>() {}
@@ -19,7 +19,7 @@ fn slam_is_send() {
 
 /// Replays ground-truth motion from the previous frame, with a fixed parallax per frame.
 struct ScriptedOdometry {
-    last: Option<(usize, Se3)>,
+    last: Option<(FrameIndex, Se3)>,
 }
 
 impl Odometry for ScriptedOdometry {
@@ -46,7 +46,7 @@ impl Odometry for ScriptedOdometry {
 
 fn frame(i: usize, pose: Se3) -> Frame {
     Frame {
-        index: i,
+        index: FrameIndex(i),
         timestamp: i as f64 * 0.1,
         image: FrameImage::Gray(image::GrayImage::new(8, 8)),
         intrinsics: PinholeIntrinsics::new(10.0, 10.0, 4.0, 4.0, 8, 8).unwrap(),
@@ -83,9 +83,16 @@ fn chains_odometry_and_places_keyframes_by_parallax() {
         assert!(err < 1e-9, "frame {i}: pose error {err}");
     }
     let r = slam.finish();
-    assert_eq!(r.keyframes, (0..30).step_by(3).collect::<Vec<_>>());
+    assert_eq!(
+        r.keyframes,
+        (0..30).step_by(3).map(FrameIndex).collect::<Vec<_>>()
+    );
     assert_eq!(r.edges.len(), r.keyframes.len() - 1);
-    assert!(r.edges.iter().all(|e| !e.is_loop() && e.to == e.from + 1));
+    assert!(
+        r.edges
+            .iter()
+            .all(|e| !e.is_loop() && e.to == e.from.next())
+    );
     let gt = r.ground_truth.unwrap();
     for (a, b) in r.trajectory.poses().iter().zip(gt.poses()) {
         assert!((a.inverse() * *b).log().norm() < 1e-9);
@@ -100,7 +107,13 @@ fn rejects_frames_out_of_order() {
         .unwrap();
     slam.process(&frame(5, circle_pose(5))).unwrap();
     let e = slam.process(&frame(5, circle_pose(6))).unwrap_err();
-    assert!(matches!(e, PipelineError::OutOfOrder { last: 5, got: 5 }));
+    assert!(matches!(
+        e,
+        PipelineError::OutOfOrder {
+            last: FrameIndex(5),
+            got: FrameIndex(5)
+        }
+    ));
 }
 
 #[test]
@@ -161,7 +174,7 @@ impl Odometry for DriftingOdometry {
 /// Closes a loop with the exact ground-truth relative pose whenever a keyframe comes back within
 /// 0.3 m of a keyframe at least 40 frames older.
 struct OracleLoopCloser {
-    keyframes: Vec<(usize, Se3)>,
+    keyframes: Vec<(FrameIndex, Se3)>,
 }
 
 impl flowloop::place_recognition::LoopCloser for OracleLoopCloser {
@@ -179,7 +192,7 @@ impl flowloop::place_recognition::LoopCloser for OracleLoopCloser {
         let gt = frame.world_from_cam.unwrap();
         let mut out = Vec::new();
         if let Some(&(i, old)) = self.keyframes.iter().find(|(i, p)| {
-            kf.frame_index >= i + 40 && (p.translation - gt.translation).norm() < 0.3
+            kf.frame_index >= *i + 40 && (p.translation - gt.translation).norm() < 0.3
         }) {
             out.push(flowloop::place_recognition::LoopClosure {
                 query: kf.frame_index,
@@ -300,14 +313,14 @@ fn background_loop_closing_gives_the_inline_result_and_reports_each_keyframe_onc
         for i in 0..140 {
             let out = slam.process(&frame(i, circle_pose(i))).unwrap();
             if out.is_keyframe {
-                keyframes.push(i);
+                keyframes.push(FrameIndex(i));
             }
             closed.extend(out.closed_keyframe);
             // A frame carries the loops of the keyframe it closed, never a later one's.
             assert!(
                 out.loop_closures
                     .iter()
-                    .all(|l| Some(l.query) == out.closed_keyframe && l.query <= i)
+                    .all(|l| Some(l.query) == out.closed_keyframe && l.query <= FrameIndex(i))
             );
             loops.extend(out.loop_closures);
         }
@@ -327,7 +340,7 @@ fn background_loop_closing_gives_the_inline_result_and_reports_each_keyframe_onc
     assert!(loops_background.len() <= background.loop_closures.len());
     // The same run: loops, edges, keyframe poses and trajectory, exactly.
     assert!(!inline.loop_closures.is_empty());
-    let pairs = |r: &flowloop::pipeline::SlamResult| -> Vec<(usize, usize)> {
+    let pairs = |r: &flowloop::pipeline::SlamResult| -> Vec<(FrameIndex, FrameIndex)> {
         r.loop_closures
             .iter()
             .map(|l| (l.query, l.matched))
@@ -528,7 +541,7 @@ type VisibleState = (
     usize,
     usize,
     usize,
-    Vec<(usize, flowloop::geometry::Sim3)>,
+    Vec<(FrameIndex, flowloop::geometry::Sim3)>,
 );
 
 fn visible_state(slam: &Slam) -> VisibleState {
@@ -543,7 +556,7 @@ fn visible_state(slam: &Slam) -> VisibleState {
 
 /// The structure every run must have: keyframes of recorded frames, a chain of odometry edges
 /// between consecutive keyframes, loops between keyframes.
-fn assert_consistent(r: &flowloop::pipeline::SlamResult, frames: &[usize]) {
+fn assert_consistent(r: &flowloop::pipeline::SlamResult, frames: &[FrameIndex]) {
     assert_eq!(r.trajectory.len(), frames.len());
     assert_eq!(r.keyframes.len(), r.keyframe_poses.len());
     assert!(r.keyframes.windows(2).all(|w| w[0] < w[1]));
@@ -558,7 +571,7 @@ fn assert_consistent(r: &flowloop::pipeline::SlamResult, frames: &[usize]) {
         odometry
             .iter()
             .enumerate()
-            .all(|(i, e)| e.from == i && e.to == i + 1)
+            .all(|(i, e)| e.from == KeyframeId(i) && e.to == KeyframeId(i + 1))
     );
     for l in &r.loop_closures {
         assert!(r.keyframes.contains(&l.query) && r.keyframes.contains(&l.matched));
@@ -610,24 +623,25 @@ fn a_failing_loop_closer_in(thread: LoopClosingThread, fails: usize) {
     for i in 0..140 {
         let before = visible_state(&slam);
         match slam.process(&frame(i, circle_pose(i))) {
-            Ok(_) => processed.push(i),
+            Ok(_) => processed.push(FrameIndex(i)),
             Err(e) => {
                 assert!(matches!(e, PipelineError::Place(_)), "{e}");
                 assert_eq!(visible_state(&slam), before, "frame {i} changed the state");
-                failed.push(i);
+                failed.push(FrameIndex(i));
             }
         }
     }
     // Keyframes every 2 frames (4 px each, 8 px threshold): the fifth is frame 8.
-    assert_eq!(failed, vec![fails], "{thread:?}");
+    assert_eq!(failed, vec![FrameIndex(fails)], "{thread:?}");
     let r = slam.finish();
     assert_consistent(&r, &processed);
     // The odometry chain goes on through the failed frame: every other frame has the pose of
     // the clean run.
     for (k, &i) in processed.iter().enumerate() {
-        let d = (r.odometry_trajectory.poses()[k].inverse() * clean.odometry_trajectory.poses()[i])
-            .log()
-            .norm();
+        let d = (r.odometry_trajectory.poses()[k].inverse()
+            * clean.odometry_trajectory.poses()[i.get()])
+        .log()
+        .norm();
         assert!(d < 1e-12, "frame {i}: odometry differs by {d}");
     }
     assert!(
@@ -666,14 +680,14 @@ fn a_failing_graph_backend_in(thread: LoopClosingThread) {
     for i in 0..140 {
         let before = visible_state(&slam);
         match slam.process(&frame(i, circle_pose(i))) {
-            Ok(_) => processed.push(i),
+            Ok(_) => processed.push(FrameIndex(i)),
             Err(e) => {
                 // The typed error keeps its cause.
                 assert!(matches!(e, PipelineError::Graph(_)), "{e}");
                 let source = std::error::Error::source(&e).map(ToString::to_string);
                 assert_eq!(source.as_deref(), Some("injected solver failure"));
                 assert_eq!(visible_state(&slam), before, "frame {i} changed the state");
-                failed.push(i);
+                failed.push(FrameIndex(i));
             }
         }
     }
@@ -693,8 +707,8 @@ fn a_failing_graph_backend_in(thread: LoopClosingThread) {
 /// Straight-line odometry, 1 m per frame along `z`, each frame a new reference with the
 /// information `diag(1e4 (translation), 1e6 (rotation))`, except frame `weak` (`1e-2`).
 struct StraightOdometry {
-    last: Option<usize>,
-    weak: usize,
+    last: Option<FrameIndex>,
+    weak: FrameIndex,
 }
 
 impl Odometry for StraightOdometry {
@@ -747,7 +761,7 @@ fn odometry_edges_carry_the_propagated_information_of_their_frames() {
         let mut slam = SlamBuilder::new(config)
             .odometry(Box::new(StraightOdometry {
                 last: None,
-                weak: 8,
+                weak: FrameIndex(8),
             }))
             .build()
             .unwrap();
@@ -768,7 +782,7 @@ fn odometry_edges_carry_the_propagated_information_of_their_frames() {
 
     let r = run(OdometryEdgeInformation::Propagated);
     // Keyframes 0, 3, 6, 9, 12: the edge 6 -> 9 spans the weak frame 8.
-    assert_eq!(r.keyframes, vec![0, 3, 6, 9, 12]);
+    assert_eq!(r.keyframes, [0, 3, 6, 9, 12].map(FrameIndex));
     let floor = unmodelled_covariance();
     for (k, e) in r.edges.iter().enumerate() {
         let info = &e.information;

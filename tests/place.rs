@@ -6,7 +6,8 @@
 mod common;
 
 use flowloop::geometry::{PinholeIntrinsics, Quat, Se3, Sim3, Vec3};
-use flowloop::input::FrameImage;
+use flowloop::input::{FrameImage, FrameIndex};
+use flowloop::pipeline::KeyframeId;
 use flowloop::place_recognition::{
     CompressedIndex, Describer, DescriptorDatabase, EntryMeta, IndexParams, KeyframeFeatures,
     Match, PlaceError, QueryOptions, RawDescriptor, Rejection, SpatialGate, TemporalWindow,
@@ -437,14 +438,14 @@ fn two_views(seed: u64, outliers: usize, scale_q: f64) -> TwoViews {
         Vec3::new(0.8, -0.1, 0.4),
     );
     let mut q = KeyframeFeatures {
-        frame_index: 100,
+        frame_index: FrameIndex(100),
         intrinsics: k,
         keypoints: Vec::new(),
         descriptors: Vec::new(),
         points: Vec::new(),
     };
     let mut m = KeyframeFeatures {
-        frame_index: 5,
+        frame_index: FrameIndex(5),
         ..q.clone()
     };
     let mut n = 0;
@@ -1256,7 +1257,7 @@ mod synthetic_loop {
         pub rejected: Vec<flowloop::place_recognition::RejectedCandidate>,
         pub stats: flowloop::place_recognition::CloserStats,
         /// Frame index -> (ground truth, local scale).
-        pub truth: std::collections::HashMap<usize, (Se3, f64)>,
+        pub truth: std::collections::HashMap<FrameIndex, (Se3, f64)>,
         pub memory_per_keyframe: f64,
     }
 
@@ -1308,7 +1309,7 @@ mod synthetic_loop {
                 };
                 prev_gt = Some(gt);
                 let info = KeyframeInfo {
-                    id: kf,
+                    id: KeyframeId(kf),
                     frame_index: f.index,
                     timestamp: f.timestamp,
                     world_from_cam: pose,
@@ -1548,7 +1549,7 @@ mod pipeline_loop {
             for (qi, (fq, pq)) in keyframes.iter().enumerate() {
                 for (mi, (fm, pm)) in keyframes[..qi].iter().enumerate() {
                     let d = (pq.translation - pm.translation).norm();
-                    if fq - fm < TRUTH.min_gap_frames || d > 25.0 {
+                    if *fq - *fm < TRUTH.min_gap_frames || d > 25.0 {
                         continue;
                     }
                     let q = db.descriptor(qi).expect("descriptor");
@@ -1558,21 +1559,21 @@ mod pipeline_loop {
                         .filter(|m| m.id + 10 <= qi)
                         .position(|m| m.id == mi);
                     let v = verify_pair(
-                        c.features(qi).expect("features"),
-                        c.features(mi).expect("features"),
+                        c.features(KeyframeId(qi)).expect("features"),
+                        c.features(KeyframeId(mi)).expect("features"),
                         &VerifyParams::default(),
                     );
                     eprintln!(
                         "pair {fq} -> {fm}: {d:.2} m, rank {rank:?}, points {} / {}, verify {:?}",
-                        c.features(qi).expect("f").point_count(),
-                        c.features(mi).expect("f").point_count(),
+                        c.features(KeyframeId(qi)).expect("f").point_count(),
+                        c.features(KeyframeId(mi)).expect("f").point_count(),
                         v.map(|v| (v.inliers, v.sim3_inliers, v.matched_from_query.scale))
                     );
                 }
             }
         }
         drop(c);
-        let gt: std::collections::HashMap<usize, Se3> = keyframes.iter().copied().collect();
+        let gt: std::collections::HashMap<FrameIndex, Se3> = keyframes.iter().copied().collect();
         let metres = 1.0;
         let report = evaluate_loops(&loops, &keyframes, &TRUTH, metres);
         let mut direction_errors_deg = Vec::new();

@@ -51,7 +51,7 @@ fn kitti_00_first100_intrinsics_counts_and_poses() {
     assert!((times[1] - 0.1037359).abs() < 1e-9);
     let frames: Vec<_> = seq.collect::<Result<_, _>>().unwrap();
     assert_eq!(frames.len(), 100);
-    assert_eq!(frames[99].index, 99);
+    assert_eq!(frames[99].index.get(), 99);
     assert!(!frames[0].image.is_rgb());
 }
 

@@ -8,7 +8,7 @@ mod common;
 
 use flowloop::formats::read_kitti_poses;
 use flowloop::geometry::{Se3, Trajectory, Vec3};
-use flowloop::pipeline::{SlamConfig, SlamResult, evaluate_run};
+use flowloop::pipeline::{FrameIndex, SlamConfig, SlamResult, evaluate_run};
 use flowloop::pose_graph::{
     G2oGraph, InitMethod, SolverParams, Weighting, optimize_g2o, read_g2o, read_g2o_with_report,
 };
@@ -212,8 +212,8 @@ fn a_run_held_at_the_first_pose_is_evaluated_unaligned() {
         trajectory: held.clone(),
         odometry_trajectory: held,
         ground_truth: Some(gt),
-        frame_indices: (0..10).collect(),
-        keyframes: vec![0],
+        frame_indices: (0..10).map(FrameIndex).collect(),
+        keyframes: vec![FrameIndex(0)],
         keyframe_poses: vec![flowloop::geometry::Sim3::identity()],
         edges: Vec::new(),
         loop_closures: Vec::new(),

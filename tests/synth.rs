@@ -482,7 +482,7 @@ fn synth_sequence_streams_frames() {
     let frames: Vec<_> = seq.map(|f| f.unwrap()).collect();
     assert_eq!(frames.len(), 3);
     for (i, f) in frames.iter().enumerate() {
-        assert_eq!(f.index, i);
+        assert_eq!(f.index.get(), i);
         assert_relative_eq!(f.timestamp, i as f64 / 10.0);
         assert_eq!(f.world_from_cam, Some(poses[i]));
         assert!(f.image.is_rgb());

@@ -25,12 +25,13 @@ use common::{shared_data, tempdir};
 use flowloop::eval::{LoopCriteria, evaluate_loops};
 use flowloop::formats::FlowField;
 use flowloop::geometry::{Mat3, Mat7, Se3, Sim3, Vec3};
-use flowloop::input::{Frame, KittiSequence};
+use flowloop::input::{Frame, FrameIndex, KittiSequence};
 use flowloop::odometry::{
     GeometricConfig, GeometricOdometry, Odometry, OdometryError, OdometryEstimate,
 };
 use flowloop::pipeline::{
-    FrameOutput, GraphBackend, GraphEdge, GraphReport, Observer, Slam, SlamBuilder, SlamConfig,
+    FrameOutput, GraphBackend, GraphEdge, GraphReport, KeyframeId, Observer, Slam, SlamBuilder,
+    SlamConfig,
 };
 use flowloop::place_recognition::{KeyframeInfo, LoopCloser, LoopClosure, PlaceError};
 use flowloop::viz::{RerunObserver, RerunOptions, RerunSink, RunContents, paths, review_layout};
@@ -243,7 +244,7 @@ struct Descriptors(Arc<Mutex<Vec<Vec<f32>>>>);
 /// Loops between keyframes at least `min_gap` frames apart whose ground-truth positions are
 /// within `radius` metres; the best thumbnail match among them wins, measured from ground truth.
 struct OracleLoopCloser {
-    keyframes: Vec<(usize, Se3)>,
+    keyframes: Vec<(FrameIndex, Se3)>,
     descriptors: Vec<Vec<f32>>,
     shared: Descriptors,
     min_gap: usize,
@@ -276,7 +277,7 @@ impl LoopCloser for OracleLoopCloser {
             .iter()
             .zip(&self.descriptors)
             .filter(|((fi, g), _)| {
-                kf.frame_index - fi >= self.min_gap
+                kf.frame_index - *fi >= self.min_gap
                     && (g.translation - gt.translation).norm() < self.radius
             })
             .map(|((fi, g), dd)| (*fi, *g, cos(&d, dd)))
@@ -298,8 +299,8 @@ impl LoopCloser for OracleLoopCloser {
         Ok(loops)
     }
 
-    fn descriptor(&self, id: usize) -> Option<&[f32]> {
-        self.descriptors.get(id).map(Vec::as_slice)
+    fn descriptor(&self, id: KeyframeId) -> Option<&[f32]> {
+        self.descriptors.get(id.get()).map(Vec::as_slice)
     }
 }
 
@@ -316,11 +317,12 @@ impl GraphBackend for SpreadBackend {
             .rev()
             .find(|e| e.is_loop())
             .ok_or("no loop edge")?;
-        let target = poses[e.from] * e.measurement;
-        let correction = target * poses[e.to].inverse();
-        let span = (e.to - e.from) as f64;
-        for (k, p) in poses.iter_mut().enumerate().skip(e.from + 1) {
-            let alpha = ((k - e.from) as f64 / span).min(1.0);
+        let (from, to) = (e.from.get(), e.to.get());
+        let target = poses[from] * e.measurement;
+        let correction = target * poses[to].inverse();
+        let span = (to - from) as f64;
+        for (k, p) in poses.iter_mut().enumerate().skip(from + 1) {
+            let alpha = ((k - from) as f64 / span).min(1.0);
             *p = Sim3::identity().interpolate(&correction, alpha) * *p;
         }
         Ok(GraphReport {
@@ -373,7 +375,7 @@ impl Odometry for SplatFlow {
 }
 
 /// Camera positions of every frame so far, recorded at frame `index`.
-type Snapshot = (usize, Vec<Vec3>);
+type Snapshot = (FrameIndex, Vec<Vec3>);
 
 /// Records `slam.trajectory()` whenever the graph was optimised.
 #[derive(Clone, Default)]
@@ -503,7 +505,7 @@ fn kitti_recording_holds_every_readme_entity_with_the_pipelines_values() {
     let cam = rows(&s, paths::CAMERA);
     assert_eq!(cam.len(), FRAMES);
     for (row, out) in cam.iter().zip(&outputs) {
-        assert_eq!(row["frame"], out.index);
+        assert_eq!(row["frame"], out.index.get());
         let t = f64s(&row["Transform3D:translation"][0]);
         let q = f64s(&row["Transform3D:quaternion"][0]);
         let p = out.world_from_cam;
@@ -528,7 +530,7 @@ fn kitti_recording_holds_every_readme_entity_with_the_pipelines_values() {
     assert_eq!(tracks.len(), with_estimate.len());
     for (row, out) in tracks.iter().zip(&with_estimate) {
         let n = out.odometry.as_ref().unwrap().correspondences.len();
-        assert_eq!(row["frame"], out.index);
+        assert_eq!(row["frame"], out.index.get());
         assert_eq!(row["LineStrips2D:strips"].as_array().unwrap().len(), n);
     }
 
@@ -540,7 +542,7 @@ fn kitti_recording_holds_every_readme_entity_with_the_pipelines_values() {
     for (frame, positions) in &captured {
         let row = est
             .iter()
-            .rfind(|r| r["frame"] == *frame)
+            .rfind(|r| r["frame"] == frame.get())
             .unwrap_or_else(|| panic!("no estimated trajectory at frame {frame}"));
         assert_points_eq(&strip(row), positions, 1e-4, "re-logged trajectory");
     }
@@ -606,19 +608,21 @@ fn kitti_recording_holds_every_readme_entity_with_the_pipelines_values() {
 
     // Precision and recall at the last keyframe = the evaluation of the whole run.
     let gt_poses = result.ground_truth.as_ref().unwrap().poses().to_vec();
+    // The run starts at frame 0, so a frame index is the position in the trajectory.
     let loops_qm: Vec<(usize, usize)> = result
         .loop_closures
         .iter()
-        .map(|l| (l.query, l.matched))
+        .map(|l| (l.query.get(), l.matched.get()))
         .collect();
     let rejected_qm: Vec<(usize, usize)> = result
         .rejected_candidates
         .iter()
-        .map(|c| (c.query, c.matched))
+        .map(|c| (c.query.get(), c.matched.get()))
         .collect();
+    let keyframe_positions: Vec<usize> = result.keyframes.iter().map(|k| k.get()).collect();
     let eval = evaluate_loops(
         &gt_poses,
-        &result.keyframes,
+        &keyframe_positions,
         &loops_qm,
         &rejected_qm,
         &loop_criteria,

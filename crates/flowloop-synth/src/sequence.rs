@@ -5,7 +5,7 @@ use super::trajectory::{FRAME_RATE, trajectory_poses};
 use super::world::World;
 use super::{SynthConfig, SynthError};
 use flowloop_geometry::{PinholeIntrinsics, Se3};
-use flowloop_io::input::{Frame, FrameImage, FrameSource, InputError};
+use flowloop_io::input::{Frame, FrameImage, FrameIndex, FrameSource, InputError};
 use std::sync::Arc;
 
 /// One synthetic frame with all its ground truth.
@@ -29,7 +29,7 @@ impl SynthFrame {
     /// The frame as delivered by a [`FrameSource`].
     pub fn to_frame(&self, intrinsics: PinholeIntrinsics) -> Frame {
         Frame {
-            index: self.index,
+            index: FrameIndex(self.index),
             timestamp: self.timestamp,
             image: FrameImage::Rgb(self.image.clone()),
             intrinsics,
@@ -183,7 +183,7 @@ impl Iterator for SynthSequence {
         self.next += 1;
         let view = render(&self.world, &pose, &self.intrinsics, self.config.condition);
         Some(Ok(Frame {
-            index: i,
+            index: FrameIndex(i),
             timestamp: i as f64 / FRAME_RATE,
             image: FrameImage::Rgb(view.image),
             intrinsics: self.intrinsics,

@@ -23,10 +23,10 @@ pub mod viz;
 /// `use flowloop::prelude::*;`.
 pub mod prelude {
     pub use crate::geometry::{PinholeIntrinsics, Se3, Sim3, Trajectory};
-    pub use crate::input::{Frame, FrameImage, FrameSource};
+    pub use crate::input::{Frame, FrameImage, FrameIndex, FrameSource};
     pub use crate::odometry::{Odometry, OdometryEstimate};
     pub use crate::pipeline::{
-        FrameOutput, Observer, PipelineError, Slam, SlamBuilder, SlamConfig, SlamResult,
+        FrameOutput, KeyframeId, Observer, PipelineError, Slam, SlamBuilder, SlamConfig, SlamResult,
     };
     pub use crate::place_recognition::{LoopCloser, LoopClosure};
 }

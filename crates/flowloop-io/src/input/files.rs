@@ -2,7 +2,7 @@
 //! image files with a time stamp and optional ground truth per frame, one decoded image per
 //! `next()`.
 
-use super::{Frame, Result, load_image};
+use super::{Frame, FrameIndex, Result, load_image};
 use flowloop_geometry::{PinholeIntrinsics, Se3};
 use std::path::PathBuf;
 
@@ -69,7 +69,7 @@ impl<G: GroundTruth> Iterator for ImageFiles<G> {
         self.next += 1;
         let size = (self.intrinsics.width, self.intrinsics.height);
         Some(load_image(path, size).map(|image| Frame {
-            index: i,
+            index: FrameIndex(i),
             timestamp: self.stamps[i],
             image,
             intrinsics: self.intrinsics,

@@ -95,11 +95,101 @@ impl FrameImage {
     }
 }
 
+/// The 0-based position of a frame in its sequence (the frame counter of a source, or of the
+/// caller's own loop): what trajectories, loop closures and keyframes are keyed by.
+///
+/// A keyframe is named by the [`FrameIndex`] of its frame in results meant for a user (loop
+/// closures, keyframe lists); the keyframe graph numbers its nodes separately
+/// (`flowloop::pipeline::KeyframeId`), so the two cannot be mixed up.
+///
+/// ```
+/// use flowloop_io::input::FrameIndex;
+///
+/// let i = FrameIndex(41).next();
+/// assert_eq!(i, FrameIndex::from(42));
+/// assert_eq!(i - FrameIndex(40), 2);
+/// assert_eq!(FrameIndex(40) + 2, i);
+/// assert_eq!(format!("frame {i}"), "frame 42");
+/// assert_eq!(serde_json::to_string(&i)?, "42");
+/// # Ok::<(), serde_json::Error>(())
+/// ```
+#[derive(
+    Clone,
+    Copy,
+    Debug,
+    Default,
+    PartialEq,
+    Eq,
+    PartialOrd,
+    Ord,
+    Hash,
+    serde::Serialize,
+    serde::Deserialize,
+)]
+#[serde(transparent)]
+pub struct FrameIndex(pub usize);
+
+impl FrameIndex {
+    /// The index as a number.
+    #[must_use]
+    pub const fn get(self) -> usize {
+        self.0
+    }
+
+    /// The frame after this one.
+    #[must_use]
+    pub const fn next(self) -> Self {
+        Self(self.0 + 1)
+    }
+}
+
+impl From<usize> for FrameIndex {
+    fn from(index: usize) -> Self {
+        Self(index)
+    }
+}
+
+impl From<FrameIndex> for usize {
+    fn from(index: FrameIndex) -> Self {
+        index.0
+    }
+}
+
+/// `index + n`: the frame `n` frames later.
+impl std::ops::Add<usize> for FrameIndex {
+    type Output = Self;
+
+    fn add(self, n: usize) -> Self {
+        Self(self.0 + n)
+    }
+}
+
+impl std::ops::AddAssign<usize> for FrameIndex {
+    fn add_assign(&mut self, n: usize) {
+        self.0 += n;
+    }
+}
+
+/// `later - earlier`: the number of frames between two indices.
+impl std::ops::Sub for FrameIndex {
+    type Output = usize;
+
+    fn sub(self, earlier: Self) -> usize {
+        self.0 - earlier.0
+    }
+}
+
+impl std::fmt::Display for FrameIndex {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        self.0.fmt(f)
+    }
+}
+
 /// A camera frame as delivered by a [`FrameSource`](super::FrameSource).
 #[derive(Clone, Debug)]
 pub struct Frame {
-    /// 0-based index in its sequence.
-    pub index: usize,
+    /// Position in its sequence.
+    pub index: FrameIndex,
     /// Time in seconds.
     pub timestamp: f64,
     /// The pixels.
@@ -131,12 +221,12 @@ impl Frame {
     /// [`InputError::Frame`] if the image is empty, its size is not `intrinsics`' size, or
     /// `timestamp` is not finite.
     pub fn new(
-        index: usize,
+        index: impl Into<FrameIndex>,
         timestamp: f64,
         image: impl Into<FrameImage>,
         intrinsics: PinholeIntrinsics,
     ) -> Result<Self> {
-        let image = image.into();
+        let (index, image) = (index.into(), image.into());
         let err = |message: String| InputError::Frame { index, message };
         let (w, h) = (image.width(), image.height());
         if w == 0 || h == 0 {

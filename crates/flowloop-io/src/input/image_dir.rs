@@ -64,6 +64,25 @@ impl ImageFolder {
 
     /// Opens `dir` with calibration `calib` and optional TUM ground truth `gt`.
     ///
+    /// ```
+    /// use flowloop_io::input::{FrameSource, ImageFolder};
+    /// # let data = std::env::var_os("FLOWLOOP_SHARED_DATA").map_or_else(
+    /// #     || std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../../shared/data"),
+    /// #     std::path::PathBuf::from,
+    /// # );
+    ///
+    /// // KITTI 00's left camera as a plain folder of PNGs, with a one-line calibration.
+    /// let calib = std::env::temp_dir().join("flowloop-doc-image-folder-calib.txt");
+    /// std::fs::write(&calib, "718.856 718.856 607.1928 185.2157\n")?;
+    /// let mut folder = ImageFolder::open(&data.join("kitti/00-first100/image_0"), &calib, None)?;
+    /// assert_eq!(folder.len(), 100);
+    /// let k = folder.intrinsics();
+    /// assert_eq!((k.width, k.height, k.fx), (1241, 376, 718.856));
+    /// let frame = folder.next().expect("a first frame")?;
+    /// assert!(frame.world_from_cam.is_none());
+    /// # Ok::<(), Box<dyn std::error::Error>>(())
+    /// ```
+    ///
     /// # Errors
     /// No images, a malformed calibration or ground-truth line (file and line), or, when matching
     /// by order, a ground-truth count different from the image count.

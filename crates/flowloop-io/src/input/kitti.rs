@@ -119,7 +119,7 @@ impl KittiSequence {
     /// assert_eq!((k.width, k.height), (1241, 376));
     /// // One image is decoded per `next()`; the ground truth comes with it.
     /// let first = seq.next().expect("a first frame")?;
-    /// assert_eq!(first.index, 0);
+    /// assert_eq!(first.index, flowloop_io::input::FrameIndex(0));
     /// assert!(first.world_from_cam.is_some());
     /// # Ok::<(), flowloop_io::input::InputError>(())
     /// ```

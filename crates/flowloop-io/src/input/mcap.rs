@@ -47,7 +47,7 @@
 //! reported at its record's offset and the stream goes on. Reading stops at the data-end
 //! record, so a file cut inside its summary section still gives all its frames.
 
-use super::{Frame, FrameImage, FrameSource, InputError, Result};
+use super::{Frame, FrameImage, FrameIndex, FrameSource, InputError, Result};
 use crate::formats::{foxglove, ros2};
 use flowloop_geometry::{Distortion, PinholeIntrinsics, Se3, Trajectory};
 use mcap::McapError;
@@ -1003,6 +1003,23 @@ impl McapSource {
     /// Opens `path` reading images from `topic` (default: the first image topic), with the
     /// default [`McapOptions`].
     ///
+    /// ```
+    /// use flowloop_io::input::{FrameSource, McapSource};
+    /// # let data = std::env::var_os("FLOWLOOP_SHARED_DATA").map_or_else(
+    /// #     || std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../../shared/data"),
+    /// #     std::path::PathBuf::from,
+    /// # );
+    ///
+    /// // A ROS 2 bag of KITTI 00: `sensor_msgs/Image` with its `CameraInfo`.
+    /// let bag = data.join("mcap/kitti00-ros2-raw/kitti00_f0-29_ros2_raw.mcap");
+    /// let mut source = McapSource::open(&bag, None)?;
+    /// let k = source.intrinsics();
+    /// assert_eq!((k.width, k.height), (1241, 376));
+    /// let frames = source.by_ref().collect::<Result<Vec<_>, _>>()?;
+    /// assert_eq!(frames.len(), 30);
+    /// # Ok::<(), flowloop_io::input::InputError>(())
+    /// ```
+    ///
     /// # Errors
     /// As [`McapSource::open_with`].
     pub fn open(path: &Path, topic: Option<&str>) -> Result<Self> {
@@ -1391,7 +1408,7 @@ impl McapSource {
             }));
         }
         Some(Ok(Frame {
-            index,
+            index: FrameIndex(index),
             timestamp: stamp.to_seconds(),
             image,
             intrinsics: k,

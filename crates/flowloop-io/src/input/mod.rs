@@ -18,7 +18,7 @@ pub use self::mcap::{
     GroundTruthTopic, McapInfo, McapOptions, McapSource, PoseTopicReader, TopicInfo,
     read_pose_topic,
 };
-pub use frame::{Frame, FrameImage};
+pub use frame::{Frame, FrameImage, FrameIndex};
 pub use image_dir::{ImageFolder, read_calibration_file};
 pub use kitti::{KittiCalibration, KittiSequence};
 pub use tartanair::TartanAirSequence;
@@ -70,7 +70,7 @@ pub enum InputError {
     #[error("frame {index}: {message}")]
     Frame {
         /// The frame's index.
-        index: usize,
+        index: FrameIndex,
         /// What is wrong.
         message: String,
     },

@@ -37,6 +37,24 @@ impl TartanAirSequence {
     /// Opens a training-layout folder (`image_left/`, optional `pose_left.txt`, optional
     /// `calib.txt`).
     ///
+    /// ```
+    /// use flowloop_io::input::{FrameSource, TartanAirSequence};
+    /// # let data = std::env::var_os("FLOWLOOP_SHARED_DATA").map_or_else(
+    /// #     || std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../../shared/data"),
+    /// #     std::path::PathBuf::from,
+    /// # );
+    ///
+    /// let mut seq = TartanAirSequence::open(&data.join("tartanair/sample-first60"))?;
+    /// assert_eq!(seq.len(), 60);
+    /// // TartanAir's own camera (no `calib.txt`): 640x480, f = 320 px.
+    /// let k = seq.intrinsics();
+    /// assert_eq!((k.width, k.height, k.fx), (640, 480, 320.0));
+    /// // Poses come from NED `pose_left.txt`, in the camera convention of the pipeline.
+    /// let first = seq.next().expect("a first frame")?;
+    /// assert!(first.image.is_rgb() && first.world_from_cam.is_some());
+    /// # Ok::<(), flowloop_io::input::InputError>(())
+    /// ```
+    ///
     /// # Errors
     /// Missing image folder, malformed pose or calibration lines, a pose count that differs from
     /// the image count, or an image size that does not match the intrinsics.

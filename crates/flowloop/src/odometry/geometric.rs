@@ -60,7 +60,7 @@ use super::window::{Window, normalized};
 use super::{Correspondence, Odometry, OdometryError, OdometryEstimate, ScaleSource};
 use crate::formats::FlowField;
 use crate::geometry::{Mat6, PinholeIntrinsics, Se3, Vec3};
-use crate::input::Frame;
+use crate::input::{Frame, FrameIndex};
 use kornia_image::{Image, ImageSize};
 use kornia_imgproc::features::CellDetectConfig;
 use kornia_imgproc::optical_flow_pyr_lk::PyrLKParams;
@@ -229,7 +229,7 @@ struct Track {
 }
 
 struct Reference {
-    index: usize,
+    index: FrameIndex,
     /// The reference frame's padded LK pyramid (built once, see [`super::lk`]).
     pyramid: LkPyramid,
     world_from_cam_gt: Option<Se3>,
@@ -468,7 +468,7 @@ fn follow(
     backward_levels: usize,
     reference: &mut LkPyramid,
     cur: &mut LkPyramid,
-    index: usize,
+    index: FrameIndex,
     lk_ms: &mut [f64],
 ) -> Result<Vec<(Track, [f32; 2])>, OdometryError> {
     let err = |e: kornia_imgproc::optical_flow_pyr_lk::PyrLKError| OdometryError::Image {
@@ -796,7 +796,7 @@ impl Odometry for GeometricOdometry {
             }));
         }
 
-        let seed = self.cfg.seed ^ frame.index as u64;
+        let seed = self.cfg.seed ^ frame.index.get() as u64;
         let params = TwoViewParams {
             threshold_px: self.cfg.ransac_threshold_px,
             max_iterations: self.cfg.ransac_iterations,
@@ -861,7 +861,8 @@ impl Odometry for GeometricOdometry {
                 (n > 1e-9 && x_unit.z > 0.0).then(|| prev.norm() / n)
             })
             .collect();
-        let frames_since_reference = frame.index.saturating_sub(ref_index).max(1) as f64;
+        let frames_since_reference =
+            frame.index.get().saturating_sub(ref_index.get()).max(1) as f64;
         let predicted_step = self.speed * frames_since_reference;
         let (step, scale) = if let Some(s) = gt_step {
             (s, ScaleSource::GroundTruth)

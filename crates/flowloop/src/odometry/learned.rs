@@ -30,7 +30,7 @@ use super::{
 use crate::formats::FlowField;
 use crate::geometry::{Mat6, PinholeIntrinsics, Se3, Vec6};
 use crate::heads::{EncodedFrame, Estimator, PairEstimate};
-use crate::input::{Frame, FrameImage};
+use crate::input::{Frame, FrameImage, FrameIndex};
 use candle_core::Device;
 use std::collections::VecDeque;
 use std::path::{Path, PathBuf};
@@ -124,7 +124,7 @@ impl Default for LearnedConfig {
 }
 
 struct Reference {
-    index: usize,
+    index: FrameIndex,
     /// The reference frame through the encoder (each frame is encoded once).
     encoded: EncodedFrame,
     intrinsics: PinholeIntrinsics,
@@ -159,7 +159,7 @@ fn estimator(cfg: &LearnedConfig) -> Result<Estimator, OdometryError> {
         .unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()));
     network(cfg)?
         .with_threads(threads)
-        .map_err(|e| net_err(0, e))
+        .map_err(|e| net_err(FrameIndex(0), e))
 }
 
 /// [`estimator`] without a pool of its own: it runs on the caller's.
@@ -174,13 +174,15 @@ fn network(cfg: &LearnedConfig) -> Result<Estimator, OdometryError> {
             &dev,
         ),
     }
-    .map_err(|e| net_err(0, e))?;
+    .map_err(|e| net_err(FrameIndex(0), e))?;
     let mut est = Estimator::new(net, &dev);
     if let Some(i) = cfg.iters {
         est = est.with_iters(i);
     }
     if let Some([w, h]) = cfg.input_size {
-        est = est.with_input_size(w, h).map_err(|e| net_err(0, e))?;
+        est = est
+            .with_input_size(w, h)
+            .map_err(|e| net_err(FrameIndex(0), e))?;
     }
     Ok(est)
 }
@@ -225,11 +227,11 @@ pub struct NetworkFlowPrior {
     jobs: Option<mpsc::Sender<Job>>,
     workers: Vec<std::thread::JoinHandle<()>>,
     /// Announced frames in order: index, their encoding's slot and the flow's receiver.
-    pending: VecDeque<(usize, Arc<EncodedSlot>, mpsc::Receiver<FlowResult>)>,
+    pending: VecDeque<(FrameIndex, Arc<EncodedSlot>, mpsc::Receiver<FlowResult>)>,
     /// The slot of the last frame sent to the workers: the next job's first frame.
     tail: Option<Arc<EncodedSlot>>,
     /// The index and slot of the last frame whose flow was returned.
-    served: Option<(usize, Arc<EncodedSlot>)>,
+    served: Option<(FrameIndex, Arc<EncodedSlot>)>,
 }
 
 /// Announced frames queued per worker at most; later announcements are ignored (a frame
@@ -340,7 +342,7 @@ impl NetworkFlowPrior {
         let (tx, rx) = mpsc::channel::<Job>();
         let rx = Arc::new(Mutex::new(rx));
         let spawn_err = |e: &dyn std::fmt::Display| OdometryError::Network {
-            index: 0,
+            index: FrameIndex(0),
             message: format!("cannot start the flow prior's threads: {e}"),
         };
         let mut handles = Vec::with_capacity(workers);
@@ -498,7 +500,7 @@ impl super::FlowPrior for NetworkFlowPrior {
     }
 }
 
-fn net_err(index: usize, e: impl std::fmt::Display) -> OdometryError {
+fn net_err(index: FrameIndex, e: impl std::fmt::Display) -> OdometryError {
     OdometryError::Network {
         index,
         message: e.to_string(),
@@ -594,7 +596,7 @@ impl LearnedOdometry {
         &self,
         pair: &PairEstimate,
         k: &PinholeIntrinsics,
-        index: usize,
+        index: FrameIndex,
     ) -> (Se3, usize, Vec<Correspondence>) {
         if self.cfg.pose_source == PoseSource::Head {
             return (pair.cam0_from_cam1, 0, Vec::new());
@@ -604,7 +606,7 @@ impl LearnedOdometry {
             threshold_px: self.cfg.ransac_threshold_px,
             max_iterations: self.cfg.ransac_iterations,
             min_inliers: self.cfg.min_inliers,
-            seed: self.cfg.seed ^ index as u64,
+            seed: self.cfg.seed ^ index.get() as u64,
         };
         match relative_pose_5pt(&x0, &x1, k, k, &params) {
             Ok(tv) => {

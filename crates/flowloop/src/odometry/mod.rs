@@ -32,7 +32,7 @@ pub use two_view::{TwoViewError, TwoViewParams, TwoViewPose, relative_pose_5pt};
 
 use crate::formats::FlowField;
 use crate::geometry::{Mat6, Se3};
-use crate::input::Frame;
+use crate::input::{Frame, FrameIndex};
 
 /// Errors of the odometry backends.
 #[derive(Debug, thiserror::Error)]
@@ -41,7 +41,7 @@ pub enum OdometryError {
     #[error("frame {index}: {message}")]
     BadFrame {
         /// Frame index.
-        index: usize,
+        index: FrameIndex,
         /// What is wrong.
         message: String,
     },
@@ -49,7 +49,7 @@ pub enum OdometryError {
     #[error("frame {index}: image operation failed: {message}")]
     Image {
         /// Frame index.
-        index: usize,
+        index: FrameIndex,
         /// kornia's message.
         message: String,
     },
@@ -57,7 +57,7 @@ pub enum OdometryError {
     #[error("frame {index}: network: {message}")]
     Network {
         /// Frame index.
-        index: usize,
+        index: FrameIndex,
         /// The message.
         message: String,
     },
@@ -100,7 +100,7 @@ pub struct Correspondence {
 #[derive(Clone, Debug)]
 pub struct OdometryEstimate {
     /// Index of the reference frame the motion is measured from.
-    pub reference: usize,
+    pub reference: FrameIndex,
     /// `ref_from_cur`: the pose of the current camera in the reference camera's frame.
     pub ref_from_cur: Se3,
     /// Information matrix of `ref_from_cur` in its tangent space `[rho; omega]`.

@@ -27,6 +27,7 @@
 
 use crate::formats::ros2;
 use crate::geometry::{Se3, Sim3, Trajectory, Vec3};
+use crate::input::FrameIndex;
 use mcap::records::MessageHeader;
 use mcap::{McapError, WriteOptions};
 use std::collections::BTreeMap;
@@ -102,9 +103,9 @@ pub struct LoopClosureEvent {
     /// Time of the query (newer) keyframe, seconds.
     pub stamp: f64,
     /// Frame index of the query keyframe.
-    pub query_index: usize,
+    pub query_index: FrameIndex,
     /// Frame index of the matched (older) keyframe.
-    pub match_index: usize,
+    pub match_index: FrameIndex,
     /// Time of the matched keyframe, seconds.
     pub match_stamp: f64,
     /// The measured edge `match_from_query` (scale 1 for an SE(3) edge).
@@ -316,8 +317,8 @@ impl<W: Write + Seek> McapResultWriter<W> {
         let e = &event.match_from_query;
         let msg = ros2::LoopClosure {
             header,
-            query_frame: u32_of(event.query_index),
-            match_frame: u32_of(event.match_index),
+            query_frame: u32_of(event.query_index.get()),
+            match_frame: u32_of(event.match_index.get()),
             match_stamp,
             match_from_query: ros2::Pose::from_se3(&Se3::new(e.rotation, e.translation)),
             scale: e.scale,

@@ -7,7 +7,7 @@
 //! written before an error are kept (chunks are complete on disk).
 
 use super::mcap::{LoopClosureEvent, McapResultWriter, McapWriterOptions, OutputError};
-use crate::input::Frame;
+use crate::input::{Frame, FrameIndex};
 use crate::pipeline::{FrameOutput, Observer, Slam, SlamResult};
 use std::collections::HashMap;
 use std::path::Path;
@@ -17,7 +17,7 @@ use std::sync::{Arc, Mutex, PoisonError};
 struct State {
     writer: Option<McapResultWriter>,
     error: Option<OutputError>,
-    stamps: HashMap<usize, f64>,
+    stamps: HashMap<FrameIndex, f64>,
 }
 
 impl State {
@@ -79,7 +79,7 @@ impl Observer for McapObserver {
             let mut result = w.write_pose(out.timestamp, &out.world_from_cam);
             if result.is_ok() && !out.loop_closures.is_empty() {
                 let keyframes = slam.keyframe_poses();
-                let position = |idx: usize| {
+                let position = |idx: FrameIndex| {
                     keyframes
                         .iter()
                         .find(|(i, _)| *i == idx)

@@ -17,8 +17,10 @@
 
 use super::{GraphBackend, GraphEdge, PipelineError, Result, ms_since};
 use crate::geometry::Sim3;
-use crate::input::Frame;
-use crate::place_recognition::{KeyframeInfo, LoopCloser, LoopClosure, RejectedCandidate};
+use crate::input::{Frame, FrameIndex};
+use crate::place_recognition::{
+    KeyframeId, KeyframeInfo, LoopCloser, LoopClosure, RejectedCandidate,
+};
 use crate::pose_graph::EdgeKind;
 use std::time::Instant;
 
@@ -46,7 +48,7 @@ pub(super) struct Job {
     pub(super) info: KeyframeInfo,
     pub(super) frame: Frame,
     /// Frame index of every keyframe so far (increasing), the new one last.
-    pub(super) keyframe_frames: Vec<usize>,
+    pub(super) keyframe_frames: Vec<FrameIndex>,
     /// `world_from_kf` of every keyframe so far.
     pub(super) poses: Vec<Sim3>,
     /// The graph's edges so far.
@@ -56,7 +58,7 @@ pub(super) struct Job {
 /// What the job of one keyframe produced, applied by the pipeline in keyframe order.
 pub(super) struct Closed {
     /// Frame index of the keyframe.
-    pub(super) keyframe: usize,
+    pub(super) keyframe: FrameIndex,
     /// The loops accepted for it whose both ends are keyframes of the graph.
     pub(super) loops: Vec<LoopClosure>,
     /// Their edges, in the same order.
@@ -85,7 +87,12 @@ impl Closer {
         let mut loops = self.closer.process_keyframe(&info, &frame)?;
         let mut rejected = self.closer.take_rejected();
         let place_ms = ms_since(t1);
-        let id_of = |frame_index: usize| keyframe_frames.binary_search(&frame_index).ok();
+        let id_of = |frame_index: FrameIndex| {
+            keyframe_frames
+                .binary_search(&frame_index)
+                .ok()
+                .map(KeyframeId)
+        };
         // A loop to a frame that is not a keyframe of the graph (one a failed frame left in the
         // closer's database) cannot become an edge, and is dropped.
         loops.retain(|l| id_of(l.matched).is_some() && id_of(l.query).is_some());

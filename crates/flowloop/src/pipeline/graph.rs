@@ -49,8 +49,8 @@ impl GraphBackend for Sim3GraphBackend {
         graph.set_fixed(NodeId(0), true)?;
         for e in edges {
             graph.add_edge(Edge {
-                from: NodeId(e.from as u64),
-                to: NodeId(e.to as u64),
+                from: NodeId(e.from.get() as u64),
+                to: NodeId(e.to.get() as u64),
                 measurement: e.measurement,
                 information: e.information,
                 kind: e.kind,

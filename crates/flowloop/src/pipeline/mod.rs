@@ -42,7 +42,9 @@ pub use uncertainty::{
 
 use crate::geometry::{Mat7, Se3, Sim3, Trajectory};
 use crate::input::Frame;
+pub use crate::input::FrameIndex;
 use crate::odometry::{GeometricOdometry, Odometry, OdometryError, OdometryEstimate};
+pub use crate::place_recognition::KeyframeId;
 use crate::place_recognition::{
     DescriptorLoopCloser, KeyframeInfo, LoopCloser, LoopCloserParams, LoopClosure, PlaceError,
     RejectedCandidate,
@@ -68,9 +70,9 @@ pub enum PipelineError {
     #[error("frame {got} arrived after frame {last}")]
     OutOfOrder {
         /// The previous frame index.
-        last: usize,
+        last: FrameIndex,
         /// The offending index.
-        got: usize,
+        got: FrameIndex,
     },
     /// The configuration cannot be read or asks for something this build cannot do.
     #[error("configuration: {0}")]
@@ -86,10 +88,10 @@ pub type Result<T, E = PipelineError> = std::result::Result<T, E>;
 /// An edge of the keyframe graph.
 #[derive(Clone, Debug)]
 pub struct GraphEdge {
-    /// Keyframe id of the first node.
-    pub from: usize,
-    /// Keyframe id of the second node.
-    pub to: usize,
+    /// The first node.
+    pub from: KeyframeId,
+    /// The second node.
+    pub to: KeyframeId,
     /// `from_from_to`: node `to` in node `from`'s frame.
     pub measurement: Sim3,
     /// Information in the Sim(3) tangent `[rho; omega; sigma]`.
@@ -159,7 +161,7 @@ pub trait GraphBackend: Send {
 #[derive(Clone, Debug)]
 pub struct FrameOutput {
     /// Frame index.
-    pub index: usize,
+    pub index: FrameIndex,
     /// Timestamp, seconds.
     pub timestamp: f64,
     /// Current best `world_from_cam` of this frame.
@@ -174,7 +176,7 @@ pub struct FrameOutput {
     /// when the loop closer runs on the caller's thread ([`LoopClosingThread::Caller`]), the
     /// previous keyframe in the background mode (its result is applied when the next keyframe
     /// arrives); `None` on other frames.
-    pub closed_keyframe: Option<usize>,
+    pub closed_keyframe: Option<FrameIndex>,
     /// Loop closures accepted for [`Self::closed_keyframe`] (their `query`).
     pub loop_closures: Vec<LoopClosure>,
     /// Retrieval candidates of [`Self::closed_keyframe`] that verification rejected, with the
@@ -190,9 +192,9 @@ pub struct FrameOutput {
 
 #[derive(Clone, Copy, Debug)]
 struct FrameRecord {
-    index: usize,
+    index: FrameIndex,
     timestamp: f64,
-    keyframe: usize,
+    keyframe: KeyframeId,
     kf_from_cam: Se3,
     odom_world_from_cam: Se3,
     ground_truth: Option<Se3>,
@@ -205,7 +207,7 @@ struct FrameRecord {
 
 #[derive(Clone, Copy, Debug)]
 struct KeyframeRecord {
-    frame_index: usize,
+    frame_index: FrameIndex,
     timestamp: f64,
     odom_world_from_cam: Se3,
     world_from_kf: Sim3,
@@ -221,9 +223,9 @@ pub struct SlamResult {
     /// Ground truth of the frames that had it, `None` if some frame lacked it.
     pub ground_truth: Option<Trajectory>,
     /// Frame index of each pose of `trajectory` (increasing; not necessarily from 0).
-    pub frame_indices: Vec<usize>,
-    /// Frame index of each keyframe.
-    pub keyframes: Vec<usize>,
+    pub frame_indices: Vec<FrameIndex>,
+    /// Frame index of each keyframe, in [`KeyframeId`] order.
+    pub keyframes: Vec<FrameIndex>,
     /// Keyframe poses `world_from_kf` after the last optimisation.
     pub keyframe_poses: Vec<Sim3>,
     /// The keyframe graph.
@@ -468,7 +470,7 @@ pub struct Slam {
     /// Parallax accumulated since the last keyframe, pixels.
     parallax_since_keyframe: f64,
     /// The odometry's current reference frame and its odometry pose.
-    reference: Option<(usize, Se3)>,
+    reference: Option<(FrameIndex, Se3)>,
     /// The covariance from the last keyframe to the odometry's reference (module
     /// `uncertainty`).
     chain: uncertainty::Chain,
@@ -488,7 +490,7 @@ struct Checkpoint {
 /// The loop-closing results a frame's output carries.
 #[derive(Default)]
 struct Applied {
-    keyframe: Option<usize>,
+    keyframe: Option<FrameIndex>,
     loops: Vec<LoopClosure>,
     rejected: Vec<RejectedCandidate>,
     graph_updated: bool,
@@ -552,7 +554,7 @@ impl Slam {
     /// a loop closer and it exposes descriptors ([`LoopCloser::descriptor`]). `None` while the
     /// loop closer works in the background ([`LoopClosingThread::Background`]): the newest
     /// keyframe's descriptor is there once its result is applied.
-    pub fn keyframe_descriptor(&self, id: usize) -> Option<&[f32]> {
+    pub fn keyframe_descriptor(&self, id: KeyframeId) -> Option<&[f32]> {
         self.closing.idle()?.closer.descriptor(id)
     }
 
@@ -567,7 +569,10 @@ impl Slam {
     }
 
     fn world_from_cam(&self, f: &FrameRecord) -> Se3 {
-        sim3_times_se3(&self.keyframes[f.keyframe].world_from_kf, &f.kf_from_cam)
+        sim3_times_se3(
+            &self.keyframes[f.keyframe.get()].world_from_kf,
+            &f.kf_from_cam,
+        )
     }
 
     /// Current best trajectory of all frames so far.
@@ -780,8 +785,8 @@ impl Slam {
             // odometry's reference, its share of the reference's error is not carried on).
             self.chain = uncertainty::Chain::default();
             if self.closing.is_on() {
-                let kf_id = self.keyframes.len() - 1;
-                let world_from_kf = self.keyframes[kf_id].world_from_kf;
+                let kf_id = KeyframeId(self.keyframes.len() - 1);
+                let world_from_kf = self.keyframes[kf_id.get()].world_from_kf;
                 let job = closing::Job {
                     info: KeyframeInfo {
                         id: kf_id,
@@ -802,8 +807,8 @@ impl Slam {
         }
         timings.place_ms = applied.place_ms;
         timings.graph_ms = applied.graph_ms;
-        let kf = self.keyframes.len() - 1;
-        let kf_odom = self.keyframes[kf].odom_world_from_cam;
+        let kf = KeyframeId(self.keyframes.len() - 1);
+        let kf_odom = self.keyframes[kf.get()].odom_world_from_cam;
         self.frames.push(FrameRecord {
             index: frame.index,
             timestamp: frame.timestamp,
@@ -848,8 +853,8 @@ impl Slam {
                 let rel = prev.odom_world_from_cam.inverse() * odom_pose;
                 let id = self.keyframes.len();
                 self.edges.push(GraphEdge {
-                    from: id - 1,
-                    to: id,
+                    from: KeyframeId(id - 1),
+                    to: KeyframeId(id),
                     measurement: Sim3::from(rel),
                     information: match self.config.odometry_edges {
                         OdometryEdgeInformation::Propagated => {
@@ -872,7 +877,7 @@ impl Slam {
     }
 
     /// Keyframe poses `world_from_kf` (frame index, pose) as currently estimated.
-    pub fn keyframe_poses(&self) -> Vec<(usize, Sim3)> {
+    pub fn keyframe_poses(&self) -> Vec<(FrameIndex, Sim3)> {
         self.keyframes
             .iter()
             .map(|k| (k.frame_index, k.world_from_kf))
@@ -939,8 +944,8 @@ pub fn write_graph_g2o(path: &std::path::Path, result: &SlamResult) -> Result<()
     }
     for e in &result.edges {
         graph.add_edge(Edge {
-            from: NodeId(e.from as u64),
-            to: NodeId(e.to as u64),
+            from: NodeId(e.from.get() as u64),
+            to: NodeId(e.to.get() as u64),
             measurement: se3(&e.measurement),
             information: e.information.fixed_view::<6, 6>(0, 0).into_owned(),
             kind: e.kind,
@@ -1028,7 +1033,7 @@ pub fn evaluate_run(r: &SlamResult) -> Result<Option<RunEvaluation>, crate::eval
         Err(e) => return Err(e),
     };
     // Frame indices to positions in the trajectory (and its ground truth).
-    let position = |frame: usize| {
+    let position = |frame: FrameIndex| {
         r.frame_indices.binary_search(&frame).map_err(|_| {
             EvalError::Mismatch(format!("frame {frame} is not in the run's trajectory"))
         })

@@ -1,7 +1,7 @@
 //! Observers: visualisation and logging hooks the core never depends on.
 
 use super::{FrameOutput, Slam, SlamResult};
-use crate::input::Frame;
+use crate::input::{Frame, FrameIndex};
 use crate::place_recognition::{LoopClosure, RejectedCandidate};
 use serde::Serialize;
 
@@ -33,7 +33,7 @@ pub trait Observer: Send {
     /// from [`Slam::flush`] / [`Slam::finish`] for the last keyframe.
     fn on_loop_closing(
         &mut self,
-        _keyframe: usize,
+        _keyframe: FrameIndex,
         _loops: &[LoopClosure],
         _rejected: &[RejectedCandidate],
         _slam: &Slam,

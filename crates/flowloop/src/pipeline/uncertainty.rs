@@ -174,7 +174,7 @@ mod tests {
 
     fn estimate(ref_from_cur: Se3, information: Mat6) -> OdometryEstimate {
         OdometryEstimate {
-            reference: 0,
+            reference: crate::input::FrameIndex(0),
             ref_from_cur,
             information,
             scale: ScaleSource::Triangulation,

@@ -12,8 +12,8 @@ use super::database::{dot, l2_normalize};
 use super::topk::Match;
 use super::verify::{KeyframeFeatures, Rejection, Verified, VerifyParams, verify_pair};
 use super::{
-    Describer, DescriptorDatabase, EntryMeta, KeyframeInfo, LoopCloser, LoopClosure, PlaceError,
-    QueryOptions, RawDescriptor, RejectedCandidate, SpatialGate, TemporalWindow,
+    Describer, DescriptorDatabase, EntryMeta, KeyframeId, KeyframeInfo, LoopCloser, LoopClosure,
+    PlaceError, QueryOptions, RawDescriptor, RejectedCandidate, SpatialGate, TemporalWindow,
 };
 use crate::geometry::{Sim3, Vec3};
 use crate::input::Frame;
@@ -209,7 +209,7 @@ impl DescriptorLoopCloser {
         self.database.add(
             descriptor,
             EntryMeta {
-                label: features.frame_index as u64,
+                label: features.frame_index.get() as u64,
                 timestamp: keyframe.timestamp,
                 position: Some(keyframe.world_from_cam.translation.into()),
             },
@@ -233,9 +233,9 @@ impl DescriptorLoopCloser {
         &self.database
     }
 
-    /// The features kept for keyframe number `id`.
-    pub fn features(&self, id: usize) -> Option<&KeyframeFeatures> {
-        self.features.get(id)
+    /// The features kept for keyframe `id`.
+    pub fn features(&self, id: KeyframeId) -> Option<&KeyframeFeatures> {
+        self.features.get(id.get())
     }
 
     /// The [`LoopCloserParams::nearby_candidates`] of a query at `position` after `path` units
@@ -414,8 +414,8 @@ impl LoopCloser for DescriptorLoopCloser {
     }
 
     /// The stored (unit) retrieval descriptor: the normalised thumbnail for the raw closer.
-    fn descriptor(&self, id: usize) -> Option<&[f32]> {
-        self.database.descriptor(id)
+    fn descriptor(&self, id: KeyframeId) -> Option<&[f32]> {
+        self.database.descriptor(id.get())
     }
 }
 
@@ -423,6 +423,7 @@ impl LoopCloser for DescriptorLoopCloser {
 mod tests {
     use super::*;
     use crate::geometry::{PinholeIntrinsics, Quat, Se3};
+    use crate::input::FrameIndex;
 
     /// Position after `s` units along a 10 x 10 square loop that starts at the origin.
     fn square(s: f64) -> Vec3 {
@@ -476,15 +477,15 @@ mod tests {
         let dim = c.database.dim();
         let k = PinholeIntrinsics::new(100.0, 100.0, 32.0, 24.0, 64, 48).unwrap();
         let features = KeyframeFeatures {
-            frame_index: 999,
+            frame_index: FrameIndex(999),
             intrinsics: k,
             keypoints: vec![[1.0, 2.0]],
             descriptors: vec![[7; 32]],
             points: vec![None],
         };
         let at = |id: usize, x: f64| KeyframeInfo {
-            id,
-            frame_index: 10 * id,
+            id: KeyframeId(id),
+            frame_index: FrameIndex(10 * id),
             timestamp: id as f64,
             world_from_cam: Se3::new(Quat::identity(), Vec3::new(x, 0.0, 0.0)),
             local_scale: 1.0,
@@ -495,9 +496,12 @@ mod tests {
         }
         assert_eq!(c.database.len(), 3);
         assert_eq!(c.path, vec![0.0, 3.0, 7.0]);
-        assert_eq!(c.features(2).map(|f| f.frame_index), Some(20));
         assert_eq!(
-            c.features(2).map(|f| f.descriptors.clone()),
+            c.features(KeyframeId(2)).map(|f| f.frame_index),
+            Some(FrameIndex(20))
+        );
+        assert_eq!(
+            c.features(KeyframeId(2)).map(|f| f.descriptors.clone()),
             Some(vec![[7; 32]])
         );
         // A descriptor of the wrong size is refused and leaves the closer as it was.

@@ -14,6 +14,7 @@
 
 use super::LoopClosure;
 use crate::geometry::Se3;
+use crate::input::FrameIndex;
 use std::collections::{HashMap, HashSet};
 
 /// What counts as a true revisit.
@@ -79,16 +80,16 @@ fn revisit(a: &Se3, b: &Se3, t: &LoopTruth) -> bool {
 /// every keyframe of the run).
 pub fn evaluate_loops(
     loops: &[LoopClosure],
-    keyframes: &[(usize, Se3)],
+    keyframes: &[(FrameIndex, Se3)],
     truth: &LoopTruth,
     metres_per_unit: f64,
 ) -> LoopReport {
-    let gt: HashMap<usize, Se3> = keyframes.iter().copied().collect();
+    let gt: HashMap<FrameIndex, Se3> = keyframes.iter().copied().collect();
     let mut r = LoopReport {
         accepted: loops.len(),
         ..LoopReport::default()
     };
-    let mut found: HashSet<usize> = HashSet::new();
+    let mut found: HashSet<FrameIndex> = HashSet::new();
     for l in loops {
         let (Some(q), Some(m)) = (gt.get(&l.query), gt.get(&l.matched)) else {
             continue;
@@ -113,7 +114,7 @@ pub fn evaluate_loops(
     };
     for (i, (fi, pi)) in keyframes.iter().enumerate() {
         let findable = keyframes[..i].iter().any(|(fj, pj)| {
-            fi.saturating_sub(*fj) >= truth.min_gap_frames && revisit(pi, pj, truth)
+            fi.get().saturating_sub(fj.get()) >= truth.min_gap_frames && revisit(pi, pj, truth)
         });
         if findable {
             r.findable += 1;

@@ -30,7 +30,7 @@ pub use loop_eval::{LoopReport, LoopTruth, evaluate_loops};
 pub use topk::Match;
 
 use crate::geometry::{Mat7, Se3, Sim3};
-use crate::input::{Frame, FrameImage};
+use crate::input::{Frame, FrameImage, FrameIndex};
 
 /// Errors of the place-recognition stage.
 #[derive(Debug, thiserror::Error)]
@@ -39,7 +39,7 @@ pub enum PlaceError {
     #[error("frame {index}: {message}")]
     BadFrame {
         /// Frame index.
-        index: usize,
+        index: FrameIndex,
         /// What is wrong.
         message: String,
     },
@@ -79,7 +79,7 @@ pub enum PlaceError {
     #[error("frame {index}: image operation failed: {message}")]
     Image {
         /// Frame index.
-        index: usize,
+        index: FrameIndex,
         /// kornia's message.
         message: String,
     },
@@ -88,13 +88,83 @@ pub enum PlaceError {
     Params(String),
 }
 
+/// The number of a keyframe in insertion order (0, 1, 2, ...): its node in the keyframe graph
+/// ([`crate::pipeline::GraphEdge`]) and its row in a loop closer's database. User-facing results
+/// name keyframes by their frame's [`FrameIndex`] instead, and the two types keep them apart.
+///
+/// ```
+/// use flowloop::pipeline::KeyframeId;
+///
+/// let first = KeyframeId::default();
+/// assert_eq!(first.next(), KeyframeId(1));
+/// assert_eq!(first + 2, KeyframeId(2));
+/// assert_eq!(usize::from(KeyframeId(7)), 7);
+/// assert_eq!(format!("keyframe {}", KeyframeId(3)), "keyframe 3");
+/// ```
+#[derive(
+    Clone,
+    Copy,
+    Debug,
+    Default,
+    PartialEq,
+    Eq,
+    PartialOrd,
+    Ord,
+    Hash,
+    serde::Serialize,
+    serde::Deserialize,
+)]
+#[serde(transparent)]
+pub struct KeyframeId(pub usize);
+
+impl KeyframeId {
+    /// The number as a `usize` (an index into per-keyframe lists).
+    #[must_use]
+    pub const fn get(self) -> usize {
+        self.0
+    }
+
+    /// The keyframe inserted after this one.
+    #[must_use]
+    pub const fn next(self) -> Self {
+        Self(self.0 + 1)
+    }
+}
+
+impl From<usize> for KeyframeId {
+    fn from(id: usize) -> Self {
+        Self(id)
+    }
+}
+
+impl From<KeyframeId> for usize {
+    fn from(id: KeyframeId) -> Self {
+        id.0
+    }
+}
+
+/// `id + n`: the keyframe inserted `n` keyframes later.
+impl std::ops::Add<usize> for KeyframeId {
+    type Output = Self;
+
+    fn add(self, n: usize) -> Self {
+        Self(self.0 + n)
+    }
+}
+
+impl std::fmt::Display for KeyframeId {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        self.0.fmt(f)
+    }
+}
+
 /// A keyframe handed to the loop closer.
 #[derive(Clone, Copy, Debug)]
 pub struct KeyframeInfo {
-    /// Keyframe number (0, 1, 2, ... in insertion order).
-    pub id: usize,
+    /// Keyframe number.
+    pub id: KeyframeId,
     /// Frame index in the sequence.
-    pub frame_index: usize,
+    pub frame_index: FrameIndex,
     /// Timestamp, seconds.
     pub timestamp: f64,
     /// Current estimate of `world_from_cam` (odometry, or optimised after earlier loops).
@@ -149,9 +219,9 @@ pub trait Describer: Send + Sync {
 #[derive(Clone, Debug, PartialEq)]
 pub struct LoopClosure {
     /// Frame index of the newer keyframe (the query).
-    pub query: usize,
+    pub query: FrameIndex,
     /// Frame index of the older keyframe it matched.
-    pub matched: usize,
+    pub matched: FrameIndex,
     /// `matched_from_query`: the query camera in the matched camera's frame. The scale part is the
     /// ratio of the two keyframes' local map scales (1 when the verifier cannot measure it, with
     /// a correspondingly small information on `sigma`).
@@ -168,9 +238,9 @@ pub struct LoopClosure {
 #[derive(Clone, Debug, PartialEq)]
 pub struct RejectedCandidate {
     /// Frame index of the newer keyframe (the query).
-    pub query: usize,
+    pub query: FrameIndex,
     /// Frame index of the older keyframe that retrieval proposed.
-    pub matched: usize,
+    pub matched: FrameIndex,
     /// Retrieval similarity (cosine) of the pair.
     pub score: f32,
     /// Why verification rejected it.
@@ -207,7 +277,7 @@ pub trait LoopCloser: Send {
     /// The place descriptor stored for keyframe `id` (a [`KeyframeInfo::id`]), for
     /// visualisation of the keyframe similarity matrix. `None` if the recognizer keeps no
     /// descriptor for it or does not expose descriptors (the default).
-    fn descriptor(&self, _id: usize) -> Option<&[f32]> {
+    fn descriptor(&self, _id: KeyframeId) -> Option<&[f32]> {
         None
     }
 

@@ -3,7 +3,7 @@
 //! thumbnails).
 
 use super::{Describer, PlaceError};
-use crate::input::FrameImage;
+use crate::input::{FrameImage, FrameIndex};
 
 /// Thumbnail descriptor (the `raw` model of `flowloop vpr-eval`).
 #[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
@@ -52,7 +52,7 @@ impl Describer for RawDescriptor {
     fn describe(&self, image: &FrameImage) -> Result<Vec<f32>, PlaceError> {
         if image.width() == 0 || image.height() == 0 || self.width == 0 || self.height == 0 {
             return Err(PlaceError::BadFrame {
-                index: 0,
+                index: FrameIndex(0),
                 message: "empty image or thumbnail size".into(),
             });
         }

@@ -51,6 +51,7 @@
 use super::PlaceError;
 use super::hamming;
 use crate::geometry::{Mat3, Mat7, PinholeIntrinsics, Quat, Se3, Sim3, Vec3};
+use crate::input::FrameIndex;
 use crate::odometry::{TwoViewParams, relative_pose_5pt};
 use kornia_algebra::Vec3F64;
 use kornia_image::{Image, ImageSize};
@@ -171,7 +172,7 @@ impl Default for VerifyParams {
 #[derive(Clone, Debug)]
 pub struct KeyframeFeatures {
     /// Frame index of the keyframe.
-    pub frame_index: usize,
+    pub frame_index: FrameIndex,
     /// Intrinsics of the keyframe's image.
     pub intrinsics: PinholeIntrinsics,
     /// Keypoints `[x, y]`, pixels.
@@ -254,7 +255,7 @@ impl KeyframeFeatures {
     /// # Errors
     /// [`PlaceError::Image`] if kornia rejects the image.
     pub fn extract(
-        frame_index: usize,
+        frame_index: FrameIndex,
         gray: &image::GrayImage,
         intrinsics: PinholeIntrinsics,
         params: &VerifyParams,
@@ -878,7 +879,7 @@ fn verify_pair_uncapped(
         params.max_hamming,
         params.ratio,
     );
-    let seed = params.seed ^ ((q.frame_index as u64) << 32) ^ m.frame_index as u64;
+    let seed = params.seed ^ ((q.frame_index.get() as u64) << 32) ^ m.frame_index.get() as u64;
     // Stage 2: the 5-point fit on all matches. It checks the rotation of the 3-D/3-D fit and
     // gives the rotation-only fallback; it is required only with `require_essential`.
     let enough = params.min_matches.max(8);

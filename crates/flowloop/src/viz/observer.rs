@@ -6,9 +6,9 @@ use super::convert::{pinhole, transform_se3, vec3};
 use super::{RerunOptions, RerunSink, RunningSim3Ate, VizError, paths};
 use crate::eval::RunningLoopEvaluation;
 use crate::geometry::{PinholeIntrinsics, Se3, Sim3, Trajectory, Vec3};
-use crate::input::{Frame, FrameImage};
+use crate::input::{Frame, FrameImage, FrameIndex};
 use crate::odometry::OdometryEstimate;
-use crate::pipeline::{FrameOutput, GraphEdge, Observer, Slam, SlamResult};
+use crate::pipeline::{FrameOutput, GraphEdge, KeyframeId, Observer, Slam, SlamResult};
 use crate::place_recognition::{LoopClosure, RejectedCandidate};
 use image::imageops::FilterType;
 use rerun::external::glam;
@@ -158,7 +158,7 @@ pub struct RerunObserver {
     wheel: FlowColorWheel,
     logged_pinhole: Option<PinholeIntrinsics>,
     /// Frame index of every frame so far (increasing).
-    frame_indices: Vec<usize>,
+    frame_indices: Vec<FrameIndex>,
     /// Ground-truth position of every frame so far (`None` where the frame had none).
     ground_truth: Vec<Option<Vec3>>,
     /// Odometry-only position of every frame so far.
@@ -176,18 +176,18 @@ pub struct RerunObserver {
     similarity: Vec<Vec<f32>>,
     descriptors_since_log: usize,
     /// Keyframe number of the next descriptor to ask the pipeline for.
-    next_descriptor: usize,
+    next_descriptor: KeyframeId,
     /// Ground truth of the keyframes whose loop closing has not been logged yet (frame index,
     /// `world_from_cam`).
-    keyframes_open: std::collections::VecDeque<(usize, Option<Se3>)>,
+    keyframes_open: std::collections::VecDeque<(FrameIndex, Option<Se3>)>,
     /// Loop-closing results received and not logged yet: they are logged at the next frame's
     /// time, or at the end.
-    closed: Vec<(usize, Vec<LoopClosure>, Vec<RejectedCandidate>)>,
+    closed: Vec<(FrameIndex, Vec<LoopClosure>, Vec<RejectedCandidate>)>,
     keyframes_since_trajectory: usize,
     graph_changed: bool,
     /// The graph moved the estimate since the trajectories were last logged.
     estimate_moved: bool,
-    last_time: Option<(usize, f64)>,
+    last_time: Option<(FrameIndex, f64)>,
     /// Scalars not sent yet, per entity.
     scalars: Vec<(&'static str, Series)>,
     frames_since_scalars: usize,
@@ -259,7 +259,7 @@ impl RerunObserver {
             descriptors: Vec::new(),
             similarity: Vec::new(),
             descriptors_since_log: 0,
-            next_descriptor: 0,
+            next_descriptor: KeyframeId(0),
             keyframes_open: std::collections::VecDeque::new(),
             closed: Vec::new(),
             keyframes_since_trajectory: usize::MAX,
@@ -326,7 +326,7 @@ impl RerunObserver {
             }
         };
         let s = &mut self.scalars[at].1;
-        s.frames.push(index as i64);
+        s.frames.push(index.get() as i64);
         s.times.push(time);
         s.values.push(value);
     }
@@ -360,8 +360,8 @@ impl RerunObserver {
         self.frames_since_scalars = 0;
     }
 
-    fn set_time(&self, index: usize, timestamp: f64) {
-        self.rec.set_time_sequence("frame", index as i64);
+    fn set_time(&self, index: FrameIndex, timestamp: f64) {
+        self.rec.set_time_sequence("frame", index.get() as i64);
         self.rec.set_duration_secs("time", timestamp);
     }
 
@@ -607,7 +607,7 @@ impl RerunObserver {
     }
 
     /// Odometry-only position of frame `index`.
-    fn odometry_at(&self, index: usize) -> Option<Vec3> {
+    fn odometry_at(&self, index: FrameIndex) -> Option<Vec3> {
         let i = self.frame_indices.binary_search(&index).ok()?;
         self.odometry.get(i).copied()
     }
@@ -618,7 +618,7 @@ impl RerunObserver {
     /// keyframe's current position; green accepted, red rejected by the robust solver.
     fn log_loops(
         &self,
-        keyframe_frames: &[usize],
+        keyframe_frames: &[FrameIndex],
         keyframe_poses: &[Sim3],
         edges: &[GraphEdge],
         rejected: &[usize],
@@ -628,9 +628,11 @@ impl RerunObserver {
         let mut colors = Vec::new();
         for (i, e) in edges.iter().enumerate().filter(|(_, e)| e.is_loop()) {
             let (Some(m), Some(now), Some(q)) = (
-                keyframe_poses.get(e.from),
-                keyframe_poses.get(e.to),
-                keyframe_frames.get(e.to).and_then(|&f| self.odometry_at(f)),
+                keyframe_poses.get(e.from.get()),
+                keyframe_poses.get(e.to.get()),
+                keyframe_frames
+                    .get(e.to.get())
+                    .and_then(|&f| self.odometry_at(f)),
             ) else {
                 continue;
             };
@@ -866,7 +868,7 @@ impl RerunObserver {
     /// without ground truth is left out.
     fn evaluate_loops(
         &mut self,
-        frame: usize,
+        frame: FrameIndex,
         gt: Option<Se3>,
         loops: &[LoopClosure],
         rejected: &[RejectedCandidate],
@@ -874,9 +876,9 @@ impl RerunObserver {
         let (Some(eval), Some(gt)) = (self.loop_eval.as_mut(), gt) else {
             return;
         };
-        let loops: Vec<usize> = loops.iter().map(|l| l.matched).collect();
-        let rejected: Vec<usize> = rejected.iter().map(|c| c.matched).collect();
-        if let Err(e) = eval.push_keyframe(frame, gt, &loops, &rejected) {
+        let loops: Vec<usize> = loops.iter().map(|l| l.matched.get()).collect();
+        let rejected: Vec<usize> = rejected.iter().map(|c| c.matched.get()).collect();
+        if let Err(e) = eval.push_keyframe(frame.get(), gt, &loops, &rejected) {
             // A match to a keyframe that had no ground truth: the evaluation stops.
             self.event(format!("loop evaluation stopped: {e}"));
             self.loop_eval = None;
@@ -1014,7 +1016,7 @@ impl Observer for RerunObserver {
         }
         self.log_closed();
         if !out.loop_closures.is_empty() || graph_changed {
-            let (frames, poses): (Vec<usize>, Vec<Sim3>) =
+            let (frames, poses): (Vec<FrameIndex>, Vec<Sim3>) =
                 slam.keyframe_poses().into_iter().unzip();
             self.log_loops(&frames, &poses, slam.edges(), slam.rejected_edges());
         }
@@ -1041,7 +1043,7 @@ impl Observer for RerunObserver {
 
     fn on_loop_closing(
         &mut self,
-        keyframe: usize,
+        keyframe: FrameIndex,
         loops: &[LoopClosure],
         rejected: &[RejectedCandidate],
         slam: &Slam,
@@ -1050,7 +1052,7 @@ impl Observer for RerunObserver {
         while let Some(d) = slam.keyframe_descriptor(self.next_descriptor) {
             self.contents.descriptors = true;
             self.add_descriptor(d);
-            self.next_descriptor += 1;
+            self.next_descriptor = self.next_descriptor.next();
         }
         self.closed
             .push((keyframe, loops.to_vec(), rejected.to_vec()));
