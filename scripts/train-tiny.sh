@@ -59,7 +59,7 @@ mkdir -p "$dir"
 out="$dir/phase-$phase.safetensors"
 
 common=(--preset tiny --steps "$steps" --out "$out" --device "$DEVICE" --threads "$threads"
-  --seed 0 --log-every 20 --eval-every 500 --checkpoint-every 100)
+  --seed 0 --log-every 20 --eval-every 500 --checkpoint-every 100 --eval-route-seeds 0,1,2,3)
 # Photographs that texture the layered pairs beside the rendered views (phase A from step
 # 7000 on): TartanAir's colour frames and KITTI 00's grey ones, at full and half size. Their
 # appearance is seen, never their motion; KITTI 07, the real drift benchmark, stays unseen.

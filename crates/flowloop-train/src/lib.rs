@@ -8,12 +8,16 @@
 //! - [`places`]: aligned place banks (day / dusk / night / winter from the same pose) and day /
 //!   night traversals for the place recognizers.
 //!
+//! - [`monitor`]: the synthetic `fast` route run through the whole pipeline with a weight
+//!   file, paper A's large-displacement case, as a training monitor.
+//!
 //! The trainers themselves live beside the networks (`flowloop-nn`,
 //! `flowloop::place_recognition::learned`); this crate only adds the data that needs the
 //! synthetic world (and so parry3d), which an embedder of `flowloop` never compiles.
 
 mod flow_synth;
 mod layered;
+pub mod monitor;
 pub mod places;
 
 pub use flow_synth::{SynthData, SynthDataConfig};

@@ -5,7 +5,9 @@ use flowloop::eval;
 use flowloop::formats::PoseFormat;
 use flowloop::input::{FrameSource, ImageFolder, KittiSequence, TartanAirSequence};
 use flowloop::output::{TrajectoryObserver, TrajectoryObserverHandle};
-use flowloop::pipeline::{LoopClosureKind, OdometryKind, SlamBuilder, SlamConfig, evaluate_run};
+use flowloop::pipeline::{
+    LoopClosureKind, OdometryKind, ReadAhead, SlamBuilder, SlamConfig, evaluate_run,
+};
 use flowloop_synth::{Condition, SynthConfig, SynthSequence, TrajectoryKind};
 use indicatif::{ProgressBar, ProgressStyle};
 use std::path::PathBuf;
@@ -344,27 +346,9 @@ pub fn run(a: Args) -> Result<()> {
     let mut signal = 0;
     // The source is read up to `lookahead` frames ahead, which the odometry starts on while
     // it tracks the current frame (the same results, sooner).
-    let mut frames = source.take(a.max_frames.unwrap_or(usize::MAX));
-    let mut ahead = std::collections::VecDeque::new();
-    let mut source_ended = false;
-    loop {
-        while !source_ended && ahead.len() <= slam.lookahead() {
-            match frames.next() {
-                Some(Ok(f)) => {
-                    slam.prefetch(&f);
-                    ahead.push_back(Ok(f));
-                }
-                Some(Err(e)) => {
-                    // Read no further: the frames before it are processed, then it fails.
-                    ahead.push_back(Err(e));
-                    source_ended = true;
-                }
-                None => source_ended = true,
-            }
-        }
-        let Some(frame) = ahead.pop_front() else {
-            break;
-        };
+    // A read error is handed out after the frames read before it, which are processed first.
+    let mut frames = ReadAhead::new(source.take(a.max_frames.unwrap_or(usize::MAX)));
+    while let Some(frame) = frames.next_frame(&mut slam) {
         signal = stop.load(Ordering::Relaxed);
         if signal != 0 {
             break;

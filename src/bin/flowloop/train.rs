@@ -7,6 +7,7 @@
 use anyhow::{Context, Result, bail};
 use candle_core::Device;
 use flowloop::heads::{ModelConfig, TrainConfig, Trainer, TrainingData, read_flow_pairs};
+use flowloop_train::monitor::RouteMonitor;
 use flowloop_train::{SynthData, SynthDataConfig};
 use indicatif::{ProgressBar, ProgressStyle};
 use std::io::Write;
@@ -89,6 +90,12 @@ pub struct Args {
     /// A monitor only: nothing in training reads it.
     #[arg(long, value_name = "DIR")]
     eval_flo: Option<PathBuf>,
+    /// World seeds of the synthetic `fast` route (150 frames at 320x240, the network at
+    /// 160x120, true step lengths) whose Sim(3) ATE with the current weights as the learned
+    /// odometry's flow prior every evaluation also logs, comma separated (paper A's
+    /// large-displacement case). A monitor only.
+    #[arg(long, value_name = "SEEDS", value_delimiter = ',')]
+    eval_route_seeds: Vec<u64>,
     /// VO ground truth longer than this (pixels) is not trained on.
     #[arg(long)]
     max_flow: Option<f32>,
@@ -225,6 +232,9 @@ pub fn run(args: Args) -> Result<()> {
         Some(dir) => read_flow_pairs(dir)?,
         None => Vec::new(),
     };
+    let route_monitor = (!args.eval_route_seeds.is_empty())
+        .then(|| RouteMonitor::fast(args.eval_route_seeds.clone()));
+    let route_weights = args.out.with_extension("route.safetensors");
     let mut log = std::fs::OpenOptions::new()
         .create(true)
         .append(true)
@@ -309,6 +319,21 @@ pub fn run(args: Args) -> Result<()> {
                 "layered": layered});
             if !monitor.is_empty() {
                 event["monitor"] = serde_json::Value::Object(monitor);
+            }
+            if let Some(m) = &route_monitor {
+                trainer.save_weights(&route_weights, &[])?;
+                let routes = m.evaluate(&route_weights);
+                std::fs::remove_file(&route_weights).ok();
+                let routes = routes.context("the route monitor")?;
+                let ates: Vec<String> = routes
+                    .iter()
+                    .map(|r| format!("seed {} {:.2} m", r.seed, r.ate_m))
+                    .collect();
+                bar.println(format!(
+                    "step {s}: fast route Sim(3) ATE {}",
+                    ates.join(", ")
+                ));
+                event["route"] = serde_json::json!(routes);
             }
             writeln!(log, "{event}")?;
         }

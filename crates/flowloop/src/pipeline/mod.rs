@@ -28,6 +28,7 @@ mod closing;
 mod config;
 mod graph;
 mod observer;
+mod read_ahead;
 mod uncertainty;
 
 pub use crate::pose_graph::EdgeKind;
@@ -35,6 +36,7 @@ pub use closing::LoopClosingThread;
 pub use config::{ConfigError, KeyframePolicy, LoopClosureKind, OdometryKind, SlamConfig};
 pub use graph::Sim3GraphBackend;
 pub use observer::{Observer, StageTimings};
+pub use read_ahead::ReadAhead;
 pub use uncertainty::{
     MAX_LOG_SCALE_VARIANCE, MAX_TANGENT_VARIANCE, MIN_VARIANCE, OdometryEdgeInformation,
     fixed_information, unmodelled_covariance,
@@ -523,8 +525,8 @@ impl Slam {
     /// far, so that the odometry starts on it in the background ([`Odometry::prefetch`]: the
     /// flow-guided backend's network runs on the next frames while the current one is
     /// tracked). A caller that has frames ahead, e.g. a file source, announces up to
-    /// [`Slam::lookahead`] of them before each [`Slam::process`]; the results are the same
-    /// with or without announcements.
+    /// [`Slam::lookahead`] of them before each [`Slam::process`] ([`ReadAhead`] does that for
+    /// an iterator of frames); the results are the same with or without announcements.
     pub fn prefetch(&mut self, frame: &Frame) {
         self.odometry.prefetch(frame);
     }
