@@ -5,7 +5,7 @@
 pub use flowloop_eval as eval;
 pub use flowloop_geometry as geometry;
 pub use flowloop_graph as pose_graph;
-pub use flowloop_io::{formats, input};
+pub use flowloop_io::{formats, ids, input};
 #[cfg(feature = "learned")]
 pub use flowloop_nn::{flow, heads};
 /// The `image` crate of [`input::FrameImage`], so that an embedder builds frames with the same

@@ -1,6 +1,6 @@
 //! One camera frame.
 
-use super::{InputError, Result};
+use super::{FrameIndex, InputError, Result};
 use flowloop_geometry::{PinholeIntrinsics, Se3};
 use std::path::Path;
 
@@ -92,96 +92,6 @@ impl FrameImage {
             Self::Gray(g) => image::DynamicImage::ImageLuma8(g.clone()).to_rgb8(),
             Self::Rgb(c) => c.clone(),
         }
-    }
-}
-
-/// The 0-based position of a frame in its sequence (the frame counter of a source, or of the
-/// caller's own loop): what trajectories, loop closures and keyframes are keyed by.
-///
-/// A keyframe is named by the [`FrameIndex`] of its frame in results meant for a user (loop
-/// closures, keyframe lists); the keyframe graph numbers its nodes separately
-/// (`flowloop::pipeline::KeyframeId`), so the two cannot be mixed up.
-///
-/// ```
-/// use flowloop_io::input::FrameIndex;
-///
-/// let i = FrameIndex(41).next();
-/// assert_eq!(i, FrameIndex::from(42));
-/// assert_eq!(i - FrameIndex(40), 2);
-/// assert_eq!(FrameIndex(40) + 2, i);
-/// assert_eq!(format!("frame {i}"), "frame 42");
-/// assert_eq!(serde_json::to_string(&i)?, "42");
-/// # Ok::<(), serde_json::Error>(())
-/// ```
-#[derive(
-    Clone,
-    Copy,
-    Debug,
-    Default,
-    PartialEq,
-    Eq,
-    PartialOrd,
-    Ord,
-    Hash,
-    serde::Serialize,
-    serde::Deserialize,
-)]
-#[serde(transparent)]
-pub struct FrameIndex(pub usize);
-
-impl FrameIndex {
-    /// The index as a number.
-    #[must_use]
-    pub const fn get(self) -> usize {
-        self.0
-    }
-
-    /// The frame after this one.
-    #[must_use]
-    pub const fn next(self) -> Self {
-        Self(self.0 + 1)
-    }
-}
-
-impl From<usize> for FrameIndex {
-    fn from(index: usize) -> Self {
-        Self(index)
-    }
-}
-
-impl From<FrameIndex> for usize {
-    fn from(index: FrameIndex) -> Self {
-        index.0
-    }
-}
-
-/// `index + n`: the frame `n` frames later.
-impl std::ops::Add<usize> for FrameIndex {
-    type Output = Self;
-
-    fn add(self, n: usize) -> Self {
-        Self(self.0 + n)
-    }
-}
-
-impl std::ops::AddAssign<usize> for FrameIndex {
-    fn add_assign(&mut self, n: usize) {
-        self.0 += n;
-    }
-}
-
-/// `later - earlier`: the number of frames between two indices.
-impl std::ops::Sub for FrameIndex {
-    type Output = usize;
-
-    fn sub(self, earlier: Self) -> usize {
-        self.0 - earlier.0
-    }
-}
-
-impl std::fmt::Display for FrameIndex {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        self.0.fmt(f)
     }
 }
 

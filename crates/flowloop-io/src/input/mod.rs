@@ -18,7 +18,8 @@ pub use self::mcap::{
     GroundTruthTopic, McapInfo, McapOptions, McapSource, PoseTopicReader, TopicInfo,
     read_pose_topic,
 };
-pub use frame::{Frame, FrameImage, FrameIndex};
+pub use crate::ids::FrameIndex;
+pub use frame::{Frame, FrameImage};
 pub use image_dir::{ImageFolder, read_calibration_file};
 pub use kitti::{KittiCalibration, KittiSequence};
 pub use tartanair::TartanAirSequence;

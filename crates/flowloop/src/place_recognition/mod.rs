@@ -88,75 +88,7 @@ pub enum PlaceError {
     Params(String),
 }
 
-/// The number of a keyframe in insertion order (0, 1, 2, ...): its node in the keyframe graph
-/// ([`crate::pipeline::GraphEdge`]) and its row in a loop closer's database. User-facing results
-/// name keyframes by their frame's [`FrameIndex`] instead, and the two types keep them apart.
-///
-/// ```
-/// use flowloop::pipeline::KeyframeId;
-///
-/// let first = KeyframeId::default();
-/// assert_eq!(first.next(), KeyframeId(1));
-/// assert_eq!(first + 2, KeyframeId(2));
-/// assert_eq!(usize::from(KeyframeId(7)), 7);
-/// assert_eq!(format!("keyframe {}", KeyframeId(3)), "keyframe 3");
-/// ```
-#[derive(
-    Clone,
-    Copy,
-    Debug,
-    Default,
-    PartialEq,
-    Eq,
-    PartialOrd,
-    Ord,
-    Hash,
-    serde::Serialize,
-    serde::Deserialize,
-)]
-#[serde(transparent)]
-pub struct KeyframeId(pub usize);
-
-impl KeyframeId {
-    /// The number as a `usize` (an index into per-keyframe lists).
-    #[must_use]
-    pub const fn get(self) -> usize {
-        self.0
-    }
-
-    /// The keyframe inserted after this one.
-    #[must_use]
-    pub const fn next(self) -> Self {
-        Self(self.0 + 1)
-    }
-}
-
-impl From<usize> for KeyframeId {
-    fn from(id: usize) -> Self {
-        Self(id)
-    }
-}
-
-impl From<KeyframeId> for usize {
-    fn from(id: KeyframeId) -> Self {
-        id.0
-    }
-}
-
-/// `id + n`: the keyframe inserted `n` keyframes later.
-impl std::ops::Add<usize> for KeyframeId {
-    type Output = Self;
-
-    fn add(self, n: usize) -> Self {
-        Self(self.0 + n)
-    }
-}
-
-impl std::fmt::Display for KeyframeId {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        self.0.fmt(f)
-    }
-}
+pub use crate::ids::KeyframeId;
 
 /// A keyframe handed to the loop closer.
 #[derive(Clone, Copy, Debug)]
