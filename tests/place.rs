@@ -1388,10 +1388,10 @@ mod synthetic_loop {
             "synthetic loop x2 ({label}, GT-driven keyframes): accepted {} correct {} precision {:.3} recall {}/{} = {:.3}, rotation error median {:.3} max {:.3} deg, translation error median {:.3} max {:.3} m, scale error median {:.3} max {:.3}, memory {:.0} B/keyframe",
             r.report.accepted,
             r.report.correct,
-            r.report.precision,
+            r.report.precision.unwrap_or(f64::NAN),
             r.report.found,
             r.report.findable,
-            r.report.recall,
+            r.report.recall.unwrap_or(f64::NAN),
             LoopReport::median(&r.report.rotation_errors_deg),
             LoopReport::max(&r.report.rotation_errors_deg),
             LoopReport::median(&t_err),
@@ -1401,8 +1401,8 @@ mod synthetic_loop {
             r.memory_per_keyframe
         );
         assert!(r.report.findable >= 10, "{:?}", r.report);
-        assert_eq!(r.report.precision, 1.0, "{:?}", r.report);
-        assert!(r.report.recall >= 0.3, "{:?}", r.report);
+        assert_eq!(r.report.precision, Some(1.0), "{:?}", r.report);
+        assert!(r.report.recall >= Some(0.3), "{:?}", r.report);
         // Every verified candidate was accepted or reported as rejected, with its stage.
         let st = &r.stats;
         assert!(!r.rejected.is_empty(), "{st:?}");
@@ -1601,10 +1601,10 @@ mod pipeline_loop {
             r.keyframes,
             rep.accepted,
             rep.correct,
-            rep.precision,
+            rep.precision.unwrap_or(f64::NAN),
             rep.found,
             rep.findable,
-            rep.recall,
+            rep.recall.unwrap_or(f64::NAN),
             LoopReport::median(&rep.rotation_errors_deg),
             LoopReport::max(&rep.rotation_errors_deg),
             LoopReport::median(&rep.translation_errors_m),
@@ -1639,7 +1639,7 @@ mod pipeline_loop {
         // that appearance ranks below the top 5; without those, 2 of 4.
         assert!(r.report.findable >= 4, "{:?}", r.report);
         assert!(r.report.found + 1 >= r.report.findable, "{:?}", r.report);
-        assert_eq!(r.report.precision, 1.0, "{:?}", r.report);
+        assert_eq!(r.report.precision, Some(1.0), "{:?}", r.report);
         // About 2,250 ORB keypoints at 640x480 (56 B each) and the descriptor.
         assert!(
             r.closer_bytes_per_keyframe < 140_000.0,

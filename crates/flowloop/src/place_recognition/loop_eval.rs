@@ -35,14 +35,14 @@ pub struct LoopReport {
     pub accepted: usize,
     /// Accepted loops that are true revisits.
     pub correct: usize,
-    /// `correct / accepted` (1 when nothing was accepted).
-    pub precision: f64,
+    /// `correct / accepted`; `None` when nothing was accepted (no precision to claim).
+    pub precision: Option<f64>,
     /// Query keyframes that have a findable true revisit.
     pub findable: usize,
     /// Findable queries with at least one correct loop.
     pub found: usize,
-    /// `found / findable`.
-    pub recall: f64,
+    /// `found / findable`; `None` when nothing was findable.
+    pub recall: Option<f64>,
     /// Rotation errors of the correct loops, degrees.
     pub rotation_errors_deg: Vec<f64>,
     /// Translation errors of the correct loops, metres.
@@ -107,11 +107,7 @@ pub fn evaluate_loops(
             .push((est.translation * metres_per_unit - rel.translation).norm());
         r.scales.push(est.scale);
     }
-    r.precision = if r.accepted == 0 {
-        1.0
-    } else {
-        r.correct as f64 / r.accepted as f64
-    };
+    r.precision = (r.accepted > 0).then(|| r.correct as f64 / r.accepted as f64);
     for (i, (fi, pi)) in keyframes.iter().enumerate() {
         let findable = keyframes[..i].iter().any(|(fj, pj)| {
             fi.get().saturating_sub(fj.get()) >= truth.min_gap_frames && revisit(pi, pj, truth)
@@ -123,10 +119,53 @@ pub fn evaluate_loops(
             }
         }
     }
-    r.recall = if r.findable == 0 {
-        0.0
-    } else {
-        r.found as f64 / r.findable as f64
-    };
+    r.recall = (r.findable > 0).then(|| r.found as f64 / r.findable as f64);
     r
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::geometry::{Mat7, Quat, Sim3, Vec3};
+
+    fn at(x: f64) -> Se3 {
+        Se3::new(Quat::identity(), Vec3::new(x, 0.0, 0.0))
+    }
+
+    fn closure(query: usize, matched: usize) -> LoopClosure {
+        LoopClosure {
+            query: FrameIndex(query),
+            matched: FrameIndex(matched),
+            matched_from_query: Sim3::identity(),
+            information: Mat7::identity(),
+            score: 1.0,
+            inliers: 100,
+        }
+    }
+
+    #[test]
+    fn precision_and_recall_are_none_without_loops_and_ratios_with_them() {
+        let truth = LoopTruth {
+            max_distance: 1.0,
+            max_angle_deg: 10.0,
+            min_gap_frames: 10,
+        };
+        // Frame 20 revisits frame 0; frame 30 is 5 m from both.
+        let keyframes = [
+            (FrameIndex(0), at(0.0)),
+            (FrameIndex(20), at(0.5)),
+            (FrameIndex(30), at(5.0)),
+        ];
+        let none = evaluate_loops(&[], &keyframes, &truth, 1.0);
+        assert_eq!((none.accepted, none.precision), (0, None));
+        assert_eq!((none.findable, none.found, none.recall), (1, 0, Some(0.0)));
+        // One right loop and one wrong one.
+        let r = evaluate_loops(&[closure(20, 0), closure(30, 0)], &keyframes, &truth, 1.0);
+        assert_eq!((r.accepted, r.correct, r.precision), (2, 1, Some(0.5)));
+        assert_eq!((r.found, r.recall), (1, Some(1.0)));
+        assert!((r.translation_errors_m[0] - 0.5).abs() < 1e-12);
+        // Nothing findable: no recall to claim either.
+        let far = evaluate_loops(&[], &keyframes[2..], &truth, 1.0);
+        assert_eq!((far.findable, far.recall), (0, None));
+    }
 }
