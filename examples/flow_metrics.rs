@@ -95,6 +95,7 @@ fn flow_pose(flow: &FlowField, k: &PinholeIntrinsics, seed: u64) -> Option<Se3> 
         max_iterations: 500,
         min_inliers: 30,
         seed,
+        triangulate: false,
     };
     relative_pose_5pt(&a, &b, k, k, &p)
         .ok()

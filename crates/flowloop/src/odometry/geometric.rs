@@ -802,6 +802,7 @@ impl Odometry for GeometricOdometry {
             max_iterations: self.cfg.ransac_iterations,
             min_inliers: self.cfg.min_inliers,
             seed,
+            triangulate: true,
         };
         let five_point = |followed: &[(Track, [f32; 2])]| {
             let x1: Vec<[f64; 2]> = followed

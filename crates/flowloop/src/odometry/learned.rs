@@ -607,6 +607,7 @@ impl LearnedOdometry {
             max_iterations: self.cfg.ransac_iterations,
             min_inliers: self.cfg.min_inliers,
             seed: self.cfg.seed ^ index.get() as u64,
+            triangulate: true,
         };
         match relative_pose_5pt(&x0, &x1, k, k, &params) {
             Ok(tv) => {

@@ -79,6 +79,10 @@ pub struct TwoViewParams {
     pub min_inliers: usize,
     /// RANSAC seed (runs are deterministic).
     pub seed: u64,
+    /// Triangulate the inliers under the pose ([`TwoViewPose::points`]); off where only the
+    /// pose is wanted (the loop verification has its keyframes' own maps), which saves about
+    /// 1 us per inlier.
+    pub triangulate: bool,
 }
 
 /// Estimates `cam2_from_cam1` (unit translation) from pixel correspondences `x1[i] <-> x2[i]` of
@@ -104,6 +108,7 @@ pub fn relative_pose_5pt(
         max_iterations,
         min_inliers,
         seed,
+        triangulate,
     } = *params;
     let needed = min_inliers.max(8);
     if x1.len() < needed || x1.len() != x2.len() {
@@ -196,25 +201,30 @@ pub fn relative_pose_5pt(
     let (r_k, t_k) = candidates[best];
     let (r, t) = (mat_from_kornia(&r_k), Vec3::new(t_k.x, t_k.y, t_k.z));
     // The points are triangulated under the voted pose, beside its refinement.
-    let (points, (r_k, t_k)): (_, (Mat3F64, Vec3F64)) = rayon::join(
-        || triangulate_inliers(&n1, &n2, &inliers, &r, &t, config.min_parallax_deg),
-        || {
-            LmRefiner::default().refine(
-                r_k,
-                t_k,
-                &RefineContext {
-                    x1: &p1,
-                    x2: &p2,
-                    k1: &kk1,
-                    k2: &kk2,
-                    inliers: &inliers,
-                    inlier_count,
-                    residual_threshold,
-                    model,
-                },
-            )
-        },
-    );
+    let refine = || {
+        LmRefiner::default().refine(
+            r_k,
+            t_k,
+            &RefineContext {
+                x1: &p1,
+                x2: &p2,
+                k1: &kk1,
+                k2: &kk2,
+                inliers: &inliers,
+                inlier_count,
+                residual_threshold,
+                model,
+            },
+        )
+    };
+    let (points, (r_k, t_k)): (_, (Mat3F64, Vec3F64)) = if triangulate {
+        rayon::join(
+            || triangulate_inliers(&n1, &n2, &inliers, &r, &t, config.min_parallax_deg),
+            refine,
+        )
+    } else {
+        (Vec::new(), refine())
+    };
     let r = mat_from_kornia(&r_k);
     let t = Vec3::new(t_k.x, t_k.y, t_k.z);
     let n = t.norm();
@@ -412,6 +422,7 @@ mod tests {
             max_iterations: 500,
             min_inliers: 30,
             seed: 1,
+            triangulate: true,
         };
         let tv = relative_pose_5pt(&x1, &x2, &k, &k, &params).expect("a motion");
         let rot_err = (tv.cam2_from_cam1.rotation.inverse() * truth.rotation).angle();
@@ -447,6 +458,15 @@ mod tests {
         errors.sort_by(f64::total_cmp);
         let median = errors[errors.len() / 2];
         assert!(median < 0.02, "median relative point error {median}");
+        // Without the triangulation: the same pose and inliers, bit for bit, and no points.
+        let pose_only = TwoViewParams {
+            triangulate: false,
+            ..params
+        };
+        let po = relative_pose_5pt(&x1, &x2, &k, &k, &pose_only).expect("a motion");
+        assert_eq!(po.cam2_from_cam1, tv.cam2_from_cam1);
+        assert_eq!(po.inliers, tv.inliers);
+        assert!(po.points.is_empty());
     }
 
     /// The composition gives what kornia's `TwoViewEstimator` (5-point solver, the same
@@ -473,6 +493,7 @@ mod tests {
                 max_iterations: 300,
                 min_inliers: 30,
                 seed,
+                triangulate: true,
             };
             let ours = relative_pose_5pt(&x1, &x2, &k, &k, &params);
             let ransac = RansacParams {

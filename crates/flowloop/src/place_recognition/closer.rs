@@ -10,14 +10,13 @@
 
 use super::database::{dot, l2_normalize};
 use super::topk::Match;
-use super::verify::{KeyframeFeatures, Rejection, Verified, VerifyParams, verify_pair};
+use super::verify::{KeyframeFeatures, Rejection, VerifyParams, verify_pair};
 use super::{
     Describer, DescriptorDatabase, EntryMeta, KeyframeId, KeyframeInfo, LoopCloser, LoopClosure,
     PlaceError, QueryOptions, RawDescriptor, RejectedCandidate, SpatialGate, TemporalWindow,
 };
 use crate::geometry::{Sim3, Vec3};
 use crate::input::Frame;
-use rayon::prelude::*;
 
 /// Parameters of [`DescriptorLoopCloser`].
 #[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
@@ -352,50 +351,47 @@ impl LoopCloser for DescriptorLoopCloser {
         let nearby = self.nearby(&descriptor, position, path, &opts, &candidates);
         candidates.extend(nearby);
         timings.retrieval_ms = lap();
-        // The candidates are verified a round of one per core at a time, and their results
-        // taken in rank order: the same loops and rejections as one after the other.
-        let pairs: Vec<(&Match, &KeyframeFeatures)> = candidates
-            .iter()
-            .filter_map(|c| self.features.get(c.id).map(|m| (c, m)))
-            .collect();
+        // The candidates are verified one at a time in rank order, each on every core (its ORB
+        // matching runs row blocks in parallel, its two-view fit the 5-point and homography
+        // models side by side), until a loop is accepted: the first candidate is usually the
+        // loop, and verifying a second one beside it would take half of its cores for a result
+        // that is dropped (benches/loop_closer: verification 18-19 -> 9.5-10 ms per keyframe
+        // against rounds of one candidate per core, the same loops).
         let mut loops = Vec::new();
         let mut rejected = Vec::new();
-        'rounds: for round in pairs.chunks(rayon::current_num_threads().max(1)) {
-            let results: Vec<Result<Verified, Rejection>> = round
-                .par_iter()
-                .map(|(_, m)| verify_pair(&feats, m, &p.verify))
-                .collect();
-            for ((c, m), result) in round.iter().zip(results) {
-                if loops.len() >= p.max_loops_per_keyframe {
-                    break 'rounds;
+        for c in &candidates {
+            if loops.len() >= p.max_loops_per_keyframe {
+                break;
+            }
+            let Some(m) = self.features.get(c.id) else {
+                continue;
+            };
+            self.stats.candidates += 1;
+            match verify_pair(&feats, m, &p.verify) {
+                Ok(v) => {
+                    self.stats.accepted += 1;
+                    loops.push(LoopClosure {
+                        query: frame.index,
+                        matched: m.frame_index,
+                        matched_from_query: v.matched_from_query,
+                        information: v.information,
+                        score: c.score,
+                        inliers: v.inliers,
+                    });
                 }
-                self.stats.candidates += 1;
-                match result {
-                    Ok(v) => {
-                        self.stats.accepted += 1;
-                        loops.push(LoopClosure {
-                            query: frame.index,
-                            matched: m.frame_index,
-                            matched_from_query: v.matched_from_query,
-                            information: v.information,
-                            score: c.score,
-                            inliers: v.inliers,
-                        });
-                    }
-                    Err(reason) => {
-                        *match reason {
-                            Rejection::FewMatches(_) => &mut self.stats.rejected_matches,
-                            Rejection::Essential(_) => &mut self.stats.rejected_essential,
-                            Rejection::FewPoints(_) => &mut self.stats.rejected_points,
-                            Rejection::RotationDisagreement(_) => &mut self.stats.rejected_rotation,
-                        } += 1;
-                        rejected.push(RejectedCandidate {
-                            query: frame.index,
-                            matched: m.frame_index,
-                            score: c.score,
-                            reason,
-                        });
-                    }
+                Err(reason) => {
+                    *match reason {
+                        Rejection::FewMatches(_) => &mut self.stats.rejected_matches,
+                        Rejection::Essential(_) => &mut self.stats.rejected_essential,
+                        Rejection::FewPoints(_) => &mut self.stats.rejected_points,
+                        Rejection::RotationDisagreement(_) => &mut self.stats.rejected_rotation,
+                    } += 1;
+                    rejected.push(RejectedCandidate {
+                        query: frame.index,
+                        matched: m.frame_index,
+                        score: c.score,
+                        reason,
+                    });
                 }
             }
         }

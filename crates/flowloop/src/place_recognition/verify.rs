@@ -926,6 +926,7 @@ fn verify_pair_uncapped(
                 max_iterations: iterations,
                 min_inliers: params.min_inliers,
                 seed,
+                triangulate: false,
             },
         )
         .map_err(|e| format!("{e} ({} matches)", matches.len()))
