@@ -4,7 +4,8 @@
 //! Held-out flow EPE and the FlyingChairs pairs can improve while the route gets worse: a phase
 //! that lowered the held-out VO EPE from 0.33x to 0.21x of zero flow took the route from 1.70 m
 //! to 18.15 m (`weights/train/README.md`). And one route is one sample: the shipped weights give
-//! 1.70 m on world seed 0 and 5.59 m on seed 1. So the monitor runs several seeds.
+//! 5.59 m on world seed 1, and 1.70 or 13.62 m on seed 0 depending on the CPU's matrix kernels
+//! (AVX2 or AVX-512), a chaotic chain. So the monitor runs several seeds.
 
 use flowloop::eval::MetricResult;
 use flowloop::input::InputError;
