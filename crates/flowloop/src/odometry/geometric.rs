@@ -54,7 +54,7 @@
 //! [`Odometry::stage_ms`] reports the time of each stage (conversion, pyramid, LK forward and
 //! backward, 5-point, scale, detection).
 
-use super::lk::{LkPyramid, track as lk_track};
+use super::lk::{LkError, LkParams, LkPyramid, track as lk_track};
 use super::two_view::{TwoViewParams, relative_pose_5pt};
 use super::window::{Window, normalized};
 use super::{Correspondence, Odometry, OdometryError, OdometryEstimate, ScaleSource};
@@ -63,7 +63,6 @@ use crate::geometry::{Mat6, PinholeIntrinsics, Se3, Vec3};
 use crate::input::{Frame, FrameIndex};
 use kornia_image::{Image, ImageSize};
 use kornia_imgproc::features::CellDetectConfig;
-use kornia_imgproc::optical_flow_pyr_lk::PyrLKParams;
 use serde::{Deserialize, Serialize};
 use std::collections::HashMap;
 
@@ -452,11 +451,8 @@ impl GeometricOdometry {
     }
 }
 
-fn lk_params(cfg: &GeometricConfig) -> PyrLKParams {
-    PyrLKParams {
-        max_level: cfg.lk_levels,
-        ..PyrLKParams::default()
-    }
+fn lk_params(cfg: &GeometricConfig) -> LkParams {
+    LkParams::new(cfg.lk_levels)
 }
 
 /// Tracks every track from the reference into the current frame (forward, then back on the
@@ -466,12 +462,12 @@ fn follow(
     tracks: &[Track],
     cfg: &GeometricConfig,
     backward_levels: usize,
-    reference: &mut LkPyramid,
-    cur: &mut LkPyramid,
+    reference: &LkPyramid,
+    cur: &LkPyramid,
     index: FrameIndex,
     lk_ms: &mut [f64],
 ) -> Result<Vec<(Track, [f32; 2])>, OdometryError> {
-    let err = |e: kornia_imgproc::optical_flow_pyr_lk::PyrLKError| OdometryError::Image {
+    let err = |e: LkError| OdometryError::Image {
         index,
         message: e.to_string(),
     };
@@ -485,9 +481,9 @@ fn follow(
     let fwd = lk_track(reference, cur, &prev_pts, &seeds, &params).map_err(err)?;
     lap(&mut lk_ms[0], &mut t); // Stage::LkForward
     // The backward call starts where it should end (module docs, step 1).
-    let back_params = PyrLKParams {
+    let back_params = LkParams {
         max_level: backward_levels,
-        ..params.clone()
+        ..params
     };
     let bwd = lk_track(cur, reference, &fwd.next_pts, &prev_pts, &back_params).map_err(err)?;
     lap(&mut lk_ms[1], &mut t); // Stage::LkBackward
@@ -501,7 +497,7 @@ fn follow(
             let p = fwd.next_pts[i];
             let back = bwd.next_pts[i];
             let fb2 = (back[0] - t.at_ref[0]).powi(2) + (back[1] - t.at_ref[1]).powi(2);
-            (fwd.status[i] == 1 && bwd.status[i] == 1 && fb2 <= max_fb2 && inside(p, w, h))
+            (fwd.status[i] && bwd.status[i] && fb2 <= max_fb2 && inside(p, w, h))
                 .then_some((*t, p))
         })
         .collect())
@@ -647,7 +643,7 @@ impl Odometry for GeometricOdometry {
         let mut t = std::time::Instant::now();
         let (u8img, f32img) = Self::images(frame)?;
         lap(&mut self.stage_ms[Stage::Convert as usize], &mut t);
-        let mut pyramid =
+        let pyramid =
             LkPyramid::new(&f32img, self.cfg.lk_levels).map_err(|e| OdometryError::Image {
                 index: frame.index,
                 message: e.to_string(),
@@ -703,8 +699,8 @@ impl Odometry for GeometricOdometry {
             &self.tracks,
             &self.cfg,
             backward_levels,
-            &mut reference.pyramid,
-            &mut pyramid,
+            &reference.pyramid,
+            &pyramid,
             frame.index,
             &mut self.stage_ms[Stage::LkForward as usize..=Stage::LkBackward as usize],
         )?;
