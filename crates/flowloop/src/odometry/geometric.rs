@@ -497,8 +497,7 @@ fn follow(
             let p = fwd.next_pts[i];
             let back = bwd.next_pts[i];
             let fb2 = (back[0] - t.at_ref[0]).powi(2) + (back[1] - t.at_ref[1]).powi(2);
-            (fwd.status[i] && bwd.status[i] && fb2 <= max_fb2 && inside(p, w, h))
-                .then_some((*t, p))
+            (fwd.status[i] && bwd.status[i] && fb2 <= max_fb2 && inside(p, w, h)).then_some((*t, p))
         })
         .collect())
 }
@@ -644,7 +643,7 @@ impl Odometry for GeometricOdometry {
         let (u8img, f32img) = Self::images(frame)?;
         lap(&mut self.stage_ms[Stage::Convert as usize], &mut t);
         let pyramid =
-            LkPyramid::new(&f32img, self.cfg.lk_levels).map_err(|e| OdometryError::Image {
+            LkPyramid::new(f32img, self.cfg.lk_levels).map_err(|e| OdometryError::Image {
                 index: frame.index,
                 message: e.to_string(),
             })?;

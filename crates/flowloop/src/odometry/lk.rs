@@ -89,7 +89,9 @@ pub(crate) struct LkResult {
 #[derive(Debug, thiserror::Error)]
 pub(crate) enum LkError {
     /// The two pyramids differ in image size or levels.
-    #[error("LK pyramids differ: {from_w}x{from_h} with {from_levels} levels against {to_w}x{to_h} with {to_levels}")]
+    #[error(
+        "LK pyramids differ: {from_w}x{from_h} with {from_levels} levels against {to_w}x{to_h} with {to_levels}"
+    )]
     Mismatch {
         from_w: usize,
         from_h: usize,
@@ -196,8 +198,10 @@ fn scharr_row(up: &[f32], mid: &[f32], dn: &[f32], ox: &mut [f32], oy: &mut [f32
     let (dl, dm, dr) = (&dn[..n], &dn[1..=n], &dn[2..n + 2]);
     let oy = &mut oy[..n];
     for i in 0..n {
-        ox[i] = SCHARR_A * (ur[i] - ul[i]) + SCHARR_B * (mr[i] - ml[i]) + SCHARR_A * (dr[i] - dl[i]);
-        oy[i] = SCHARR_A * (dl[i] - ul[i]) + SCHARR_B * (dm[i] - um[i]) + SCHARR_A * (dr[i] - ur[i]);
+        ox[i] =
+            SCHARR_A * (ur[i] - ul[i]) + SCHARR_B * (mr[i] - ml[i]) + SCHARR_A * (dr[i] - dl[i]);
+        oy[i] =
+            SCHARR_A * (dl[i] - ul[i]) + SCHARR_B * (dm[i] - um[i]) + SCHARR_A * (dr[i] - ur[i]);
     }
 }
 
@@ -244,7 +248,7 @@ impl LkPyramid {
     ///
     /// # Errors
     /// An empty image.
-    pub(crate) fn new(img: &Image<f32, 1>, max_level: usize) -> Result<Self, ImageError> {
+    pub(crate) fn new(img: Image<f32, 1>, max_level: usize) -> Result<Self, ImageError> {
         if img.width() == 0 || img.height() == 0 {
             return Err(ImageError::InvalidImageSize(
                 img.width(),
@@ -254,7 +258,7 @@ impl LkPyramid {
             ));
         }
         let mut levels = Vec::with_capacity(max_level + 1);
-        levels.push(img.clone());
+        levels.push(img);
         for l in 1..=max_level {
             let next = pyrdown(&levels[l - 1])?;
             levels.push(next);
@@ -383,10 +387,9 @@ impl Bilinear {
     /// `(x0, y0)` with row stride `stride`.
     #[inline(always)]
     fn row<const FMA: bool>(&self, src: &[f32], stride: usize, r: usize) -> [f32; LANES] {
-        let top: &[f32; SPAN] = src[r * stride..][..SPAN].try_into().expect("SPAN columns");
-        let bot: &[f32; SPAN] = src[(r + 1) * stride..][..SPAN]
-            .try_into()
-            .expect("SPAN columns");
+        // Slices of exactly SPAN, so that the indexing below needs no checks.
+        let top = &src[r * stride..][..SPAN];
+        let bot = &src[(r + 1) * stride..][..SPAN];
         let [w00, w01, w10, w11] = self.w;
         // A plain loop, not `array::from_fn`: that is not inlined into the AVX2 build.
         let mut out = [0.0f32; LANES];
@@ -599,6 +602,7 @@ fn track_point<const FMA: bool>(
             return None;
         }
         let inv_det = 1.0 / det;
+        let eps = params.epsilon;
         for _ in 0..params.max_iter {
             let (xn, yn) = (x + dx, y + dy);
             if !within(xn, yn) {
@@ -609,7 +613,7 @@ fn track_point<const FMA: bool>(
             let step_y = inv_det * (a * e - b * d);
             dx += step_x;
             dy += step_y;
-            if step_x * step_x + step_y * step_y < params.epsilon * params.epsilon {
+            if step_x * step_x + step_y * step_y < eps * eps {
                 break;
             }
         }
@@ -801,7 +805,11 @@ mod tests {
             &params,
         )
         .unwrap();
-        let next = r.next_pts.iter().map(|q| [q[0] - off, q[1] - off]).collect();
+        let next = r
+            .next_pts
+            .iter()
+            .map(|q| [q[0] - off, q[1] - off])
+            .collect();
         (next, r.status.iter().map(|&s| s == 1).collect(), r.error)
     }
 
@@ -822,8 +830,8 @@ mod tests {
             seeds.push([x + 4.3 + 0.5 * ((i % 3) as f32 - 1.0), y - 2.6]);
         }
         for (levels, max_level) in [(3, 3), (3, 0), (2, 1), (0, 0)] {
-            let pa = LkPyramid::new(&a, levels).unwrap();
-            let pb = LkPyramid::new(&b, levels).unwrap();
+            let pa = LkPyramid::new(a.clone(), levels).unwrap();
+            let pb = LkPyramid::new(b.clone(), levels).unwrap();
             let params = LkParams::new(max_level);
             let ours = track(&pa, &pb, &pts, &seeds, &params).unwrap();
             let (next, status, error) = kornia_reference(&a, &b, levels, &pts, &seeds, max_level);
@@ -847,11 +855,17 @@ mod tests {
                 // row); a point past the border that converges slowly moves by 1.2e-3 px.
                 assert!(e < 2e-3, "{case}: {q:?} vs kornia {r:?}");
                 let (qp, ep) = portable[i].unwrap();
-                assert!((qp[0] - r[0]).hypot(qp[1] - r[1]) < 2e-3, "{case}: portable");
+                assert!(
+                    (qp[0] - r[0]).hypot(qp[1] - r[1]) < 2e-3,
+                    "{case}: portable"
+                );
                 assert!((ours.error[i] - error[i]).abs() < 1e-4, "{case}: error");
                 assert!((ep - error[i]).abs() < 1e-4, "{case}: portable error");
             }
-            assert!(tracked > 60, "levels {levels}/{max_level}: {tracked} tracked");
+            assert!(
+                tracked > 60,
+                "levels {levels}/{max_level}: {tracked} tracked"
+            );
         }
     }
 
@@ -894,6 +908,76 @@ mod tests {
         }
     }
 
+    /// A KITTI image in `[0, 1]`.
+    fn kitti(seq: &str, frame: usize) -> Image<f32, 1> {
+        let root = std::env::var_os("FLOWLOOP_SHARED_DATA").map_or_else(
+            || std::path::PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../../shared/data"),
+            std::path::PathBuf::from,
+        );
+        let path = root.join(format!("kitti/{seq}/image_0/{frame:06}.png"));
+        let Ok(img) = image::open(&path) else {
+            panic!("fixture {} missing", path.display());
+        };
+        let g = img.to_luma8();
+        let size = ImageSize {
+            width: g.width() as usize,
+            height: g.height() as usize,
+        };
+        Image::new(
+            size,
+            g.as_raw().iter().map(|&v| f32::from(v) / 255.0).collect(),
+        )
+        .unwrap()
+    }
+
+    /// On real frames (KITTI 00 0 -> 3 and 07 0 -> 4, a grid of points up to the border), the
+    /// tracker agrees with kornia on padded pyramids point for point.
+    #[test]
+    fn matches_kornia_on_kitti_pairs() {
+        for (seq, a, b) in [("00-first100", 0, 3), ("07-video-0-499", 0, 4)] {
+            let (ia, ib) = (kitti(seq, a), kitti(seq, b));
+            let (w, h) = (ia.width(), ia.height());
+            let pts: Vec<[f32; 2]> = (0..h / 7)
+                .flat_map(|r| {
+                    (0..w / 7).map(move |c| [(7 * c) as f32 + 0.5, (7 * r) as f32 + 0.25])
+                })
+                .collect();
+            let pa = LkPyramid::new(ia.clone(), 3).unwrap();
+            let pb = LkPyramid::new(ib.clone(), 3).unwrap();
+            let ours = track(&pa, &pb, &pts, &pts, &LkParams::new(3)).unwrap();
+            let (next, status, _) = kornia_reference(&ia, &ib, 3, &pts, &pts, 3);
+            let mut diff_status = 0;
+            let mut worst = 0.0f32;
+            let mut far = 0;
+            let mut n = 0;
+            for i in 0..pts.len() {
+                if ours.status[i] != status[i] {
+                    diff_status += 1;
+                    continue;
+                }
+                if status[i] {
+                    n += 1;
+                    let (q, r) = (ours.next_pts[i], next[i]);
+                    let e = (q[0] - r[0]).hypot(q[1] - r[1]);
+                    worst = worst.max(e);
+                    if e > 1e-2 {
+                        far += 1;
+                    }
+                }
+            }
+            // Measured: 9381 and 2457 points, 4074 and 1079 tracked by both, no status
+            // differs; 5 and 2 points differ by more than 0.01 px (at most 0.11 px, windows
+            // that converge slowly, where the order of the sums shows).
+            assert!(n > pts.len() / 3, "{seq}: {n} of {} tracked", pts.len());
+            assert!(
+                diff_status * 1000 <= pts.len(),
+                "{seq}: {diff_status} statuses differ"
+            );
+            assert!(far * 200 <= n, "{seq}: {far} of {n} points beyond 0.01 px");
+            assert!(worst < 0.5, "{seq}: worst difference {worst} px");
+        }
+    }
+
     /// A call on the finest levels only (the backward call of the forward-backward check)
     /// recovers a small shift from a seed next to it, and the same pyramids then serve a
     /// call on all levels.
@@ -901,8 +985,8 @@ mod tests {
     fn a_call_on_fewer_levels_keeps_the_pyramid() {
         let (w, h) = (320, 240);
         let (dx, dy) = (0.6f32, -0.4f32);
-        let pa = LkPyramid::new(&texture(w, h, 0.0, 0.0), 3).unwrap();
-        let pb = LkPyramid::new(&texture(w, h, dx, dy), 3).unwrap();
+        let pa = LkPyramid::new(texture(w, h, 0.0, 0.0), 3).unwrap();
+        let pb = LkPyramid::new(texture(w, h, dx, dy), 3).unwrap();
         let pts = [[160.0f32, 120.0], [80.5, 60.2]];
         let fine = LkParams::new(0);
         let r = track(&pa, &pb, &pts, &pts, &fine).unwrap();
@@ -913,7 +997,7 @@ mod tests {
         assert_eq!((pa.max_level(), pb.max_level()), (3, 3));
         assert_eq!((pa.grad_x.len(), pa.grad_y.len()), (4, 4));
         // A full call recovers a shift beyond level 0's reach.
-        let pc = LkPyramid::new(&texture(w, h, 12.0, 7.0), 3).unwrap();
+        let pc = LkPyramid::new(texture(w, h, 12.0, 7.0), 3).unwrap();
         let full = LkParams::new(3);
         let r = track(&pa, &pc, &pts, &pts, &full).unwrap();
         let e = (r.next_pts[0][0] - 172.0).hypot(r.next_pts[0][1] - 127.0);
@@ -927,8 +1011,8 @@ mod tests {
         let (w, h) = (320, 240);
         let a = texture(w, h, 0.0, 0.0);
         let b = texture(w, h, 0.0, 0.0);
-        let pa = LkPyramid::new(&a, 3).unwrap();
-        let pb = LkPyramid::new(&b, 3).unwrap();
+        let pa = LkPyramid::new(a, 3).unwrap();
+        let pb = LkPyramid::new(b, 3).unwrap();
         let pts = [[100.0f32, 100.0], [100.0, 100.0]];
         let seeds = [[100.0f32, 100.0], [-400.0, 100.0]];
         let params = LkParams::new(3);
@@ -945,8 +1029,8 @@ mod tests {
         let (dx, dy) = (3.4f32, -2.2f32);
         let a = texture(w, h, 0.0, 0.0);
         let b = texture(w, h, dx, dy);
-        let pa = LkPyramid::new(&a, 3).unwrap();
-        let pb = LkPyramid::new(&b, 3).unwrap();
+        let pa = LkPyramid::new(a, 3).unwrap();
+        let pb = LkPyramid::new(b, 3).unwrap();
         assert_eq!(pa.image_size(), (w, h));
         assert_eq!(pa.max_level(), 3);
         let pts: Vec<[f32; 2]> = [
