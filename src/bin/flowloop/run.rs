@@ -344,10 +344,12 @@ pub fn run(a: Args) -> Result<()> {
     let start = std::time::Instant::now();
     let mut failure = None;
     let mut signal = 0;
-    // The source is read up to `lookahead` frames ahead, which the odometry starts on while
-    // it tracks the current frame (the same results, sooner).
-    // A read error is handed out after the frames read before it, which are processed first.
-    let mut frames = ReadAhead::new(source.take(a.max_frames.unwrap_or(usize::MAX)));
+    // The source is read (decoded) on a thread of its own, and announced up to `lookahead`
+    // frames ahead, which the odometry starts on while it tracks the current frame (the same
+    // results, sooner). A read error is handed out after the frames read before it, which are
+    // processed first.
+    let mut frames = ReadAhead::in_background(source.take(a.max_frames.unwrap_or(usize::MAX)))
+        .context("cannot start the reader thread")?;
     while let Some(frame) = frames.next_frame(&mut slam) {
         signal = stop.load(Ordering::Relaxed);
         if signal != 0 {

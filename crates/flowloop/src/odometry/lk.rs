@@ -683,11 +683,18 @@ pub(crate) fn track(
         });
     }
     let simd = simd();
-    let found: Vec<Option<([f32; 2], f32)>> = pts
+    // Points in image order (bands of rows, then columns), so that the windows one thread
+    // tracks one after the other share cache lines of the levels.
+    let mut order: Vec<u32> = (0..pts.len() as u32).collect();
+    order.sort_unstable_by_key(|&i| {
+        let p = pts[i as usize];
+        ((p[1].max(0.0) as u32 / 16) << 16) | (p[0].max(0.0) as u32).min(0xffff)
+    });
+    let sorted: Vec<Option<([f32; 2], f32)>> = order
         .par_iter()
-        .zip(seeds)
         .with_min_len(16)
-        .map_init(Scratch::new, |scratch, (&pt, &seed)| {
+        .map_init(Scratch::new, |scratch, &i| {
+            let (pt, seed) = (pts[i as usize], seeds[i as usize]);
             #[cfg(target_arch = "x86_64")]
             if simd {
                 // SAFETY: the CPU has AVX2 and FMA (checked above).
@@ -698,6 +705,10 @@ pub(crate) fn track(
             track_point::<false>(from, to, pt, seed, params, scratch)
         })
         .collect();
+    let mut found = vec![None; pts.len()];
+    for (&i, f) in order.iter().zip(sorted) {
+        found[i as usize] = f;
+    }
     let mut out = LkResult {
         next_pts: Vec::with_capacity(pts.len()),
         status: Vec::with_capacity(pts.len()),

@@ -1,9 +1,11 @@
 //! Reading a frame source ahead of the pipeline: frames read early are announced to the
-//! odometry ([`Slam::prefetch`]), which starts on them while it tracks the current frame.
+//! odometry ([`Slam::prefetch`]), which starts on them while it tracks the current frame, and
+//! a source can be read (its images decoded) on a thread of its own.
 
 use super::Slam;
 use crate::input::Frame;
 use std::collections::VecDeque;
+use std::sync::mpsc::{Receiver, sync_channel};
 
 /// The frames of a source, read up to [`Slam::lookahead`] frames ahead of the one handed out and
 /// announced to the pipeline as they are read (so every frame is announced before it is handed
@@ -32,10 +34,22 @@ use std::collections::VecDeque;
 /// # Ok::<(), Box<dyn std::error::Error>>(())
 /// ```
 pub struct ReadAhead<I: Iterator> {
-    frames: I,
+    frames: Feed<I>,
     ahead: VecDeque<I::Item>,
     ended: bool,
 }
+
+/// Where a [`ReadAhead`] takes its frames from.
+enum Feed<I: Iterator> {
+    /// The source itself, read on the caller's thread when a frame is needed.
+    Inline(I),
+    /// The frames that a reader thread has read ([`ReadAhead::in_background`]).
+    Thread(Receiver<I::Item>),
+}
+
+/// Frames that the reader thread of [`ReadAhead::in_background`] reads ahead of the ones
+/// taken from it.
+const BACKGROUND_DEPTH: usize = 2;
 
 impl<I, E> ReadAhead<I>
 where
@@ -44,9 +58,49 @@ where
     /// Reads `frames` (a [`crate::input::FrameSource`] or any iterator of frames).
     pub fn new(frames: I) -> Self {
         Self {
-            frames,
+            frames: Feed::Inline(frames),
             ahead: VecDeque::new(),
             ended: false,
+        }
+    }
+
+    /// Reads `frames` on a thread of its own, up to two frames ahead of the ones handed out
+    /// (and announced) here, so that decoding the images overlaps the pipeline's work: the
+    /// same frames, in the same order, with the same announcements as [`ReadAhead::new`].
+    /// The reader stops after a read error, when the source ends, and when this `ReadAhead`
+    /// is dropped (at its next frame; it is not waited for, so a source that blocks, such as
+    /// a live camera, cannot hold up the caller).
+    ///
+    /// # Errors
+    /// The operating system's error if the thread cannot be started.
+    pub fn in_background(frames: I) -> std::io::Result<Self>
+    where
+        I: Send + 'static,
+        E: Send + 'static,
+    {
+        let (tx, rx) = sync_channel(BACKGROUND_DEPTH);
+        std::thread::Builder::new()
+            .name("flowloop-reader".into())
+            .spawn(move || {
+                for item in frames {
+                    let failed = item.is_err();
+                    if tx.send(item).is_err() || failed {
+                        break;
+                    }
+                }
+            })?;
+        Ok(Self {
+            frames: Feed::Thread(rx),
+            ahead: VecDeque::new(),
+            ended: false,
+        })
+    }
+
+    /// The source's next item.
+    fn read(&mut self) -> Option<Result<Frame, E>> {
+        match &mut self.frames {
+            Feed::Inline(frames) => frames.next(),
+            Feed::Thread(rx) => rx.recv().ok(),
         }
     }
 
@@ -54,7 +108,7 @@ where
     /// `slam.lookahead()` frames behind it; `None` when the source is exhausted.
     pub fn next_frame(&mut self, slam: &mut Slam) -> Option<Result<Frame, E>> {
         while !self.ended && self.ahead.len() <= slam.lookahead() {
-            match self.frames.next() {
+            match self.read() {
                 Some(Ok(frame)) => {
                     slam.prefetch(&frame);
                     self.ahead.push_back(Ok(frame));
@@ -129,7 +183,19 @@ mod tests {
         .unwrap()
     }
 
+    /// [`run_with`] inline and in the background, which must agree.
     fn run(ahead: usize, items: Vec<Result<Frame, &'static str>>) -> (Vec<String>, Vec<String>) {
+        let inline = run_with(ahead, items.clone(), false);
+        let background = run_with(ahead, items, true);
+        assert_eq!(inline, background, "inline and background readers differ");
+        inline
+    }
+
+    fn run_with(
+        ahead: usize,
+        items: Vec<Result<Frame, &'static str>>,
+        background: bool,
+    ) -> (Vec<String>, Vec<String>) {
         let log = Arc::new(Mutex::new(Vec::new()));
         let config = SlamConfig {
             loop_closure: LoopClosureKind::None,
@@ -142,7 +208,11 @@ mod tests {
             }))
             .build()
             .unwrap();
-        let mut reader = ReadAhead::new(items.into_iter());
+        let mut reader = if background {
+            ReadAhead::in_background(items.into_iter()).unwrap()
+        } else {
+            ReadAhead::new(items.into_iter())
+        };
         let mut out = Vec::new();
         while let Some(item) = reader.next_frame(&mut slam) {
             match item {
