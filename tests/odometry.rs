@@ -164,7 +164,6 @@ fn kitti_correspondences_match_inliers_and_parallax() {
     assert_eq!(
         names,
         [
-            "convert",
             "pyramid",
             "lk_forward",
             "lk_backward",

@@ -5,7 +5,7 @@
 //!
 //! The backend keeps a *reference frame* and a set of tracks (corners with ids) found in it.
 //! For every new frame:
-//! 1. the tracks are followed from the reference into the frame with kornia's pyramidal LK,
+//! 1. the tracks are followed from the reference into the frame with pyramidal LK,
 //!    seeded with their last position (moved by the previous -> current flow of a
 //!    [`FlowPrior`] when the backend has one, e.g. the learned network's: displacements
 //!    beyond the pyramid's reach then start next to their answer), and kept only if
@@ -13,9 +13,9 @@
 //!    [`GeometricConfig::max_forward_backward_px`] of the start. The backward call starts at
 //!    that start, so without a prior it runs on the finest levels only
 //!    ([`GeometricConfig::lk_backward_levels`]). Each frame's pyramid is built
-//!    once and every level padded by its replicated border, so every 21x21 window around a
-//!    point of the image takes kornia's interior fast path, and a track that leaves the image
-//!    is dropped (module `odometry::lk`);
+//!    once (on a thread of its own for a frame announced by [`Odometry::prefetch`], while the
+//!    frame before it is tracked), and a track that leaves the image is dropped (module
+//!    `odometry::lk`: an own LK kernel, kornia's numbers);
 //! 2. with a [`FlowPrior`], the backend also keeps *flow tracks*: a grid of points (one per
 //!    16 pixels) seeded at each new reference and moved by the prior's flow alone,
 //!    so they reach textureless surfaces and motions where LK gives up. They are the second
@@ -51,17 +51,18 @@
 //!    cell FAST cascade, at one row scan per threshold: module `odometry::fast_cells`), up to
 //!    [`GeometricConfig::max_features`].
 //!
-//! [`Odometry::stage_ms`] reports the time of each stage (conversion, pyramid, LK forward and
+//! [`Odometry::stage_ms`] reports the time of each stage (images and pyramid, LK forward and
 //! backward, 5-point, scale, detection).
 
 use super::lk::{LkError, LkParams, LkPyramid, track as lk_track};
+use super::prepare::{Prepared, Preparer, prepare};
 use super::two_view::{TwoViewParams, relative_pose_5pt};
 use super::window::{Window, normalized};
 use super::{Correspondence, Odometry, OdometryError, OdometryEstimate, ScaleSource};
 use crate::formats::FlowField;
 use crate::geometry::{Mat6, PinholeIntrinsics, Se3, Vec3};
 use crate::input::{Frame, FrameIndex};
-use kornia_image::{Image, ImageSize};
+use kornia_image::Image;
 use kornia_imgproc::features::CellDetectConfig;
 use serde::{Deserialize, Serialize};
 use std::collections::HashMap;
@@ -229,7 +230,7 @@ struct Track {
 
 struct Reference {
     index: FrameIndex,
-    /// The reference frame's padded LK pyramid (built once, see [`super::lk`]).
+    /// The reference frame's LK pyramid (built once, see [`super::lk`]).
     pyramid: LkPyramid,
     world_from_cam_gt: Option<Se3>,
 }
@@ -264,14 +265,18 @@ pub struct GeometricOdometry {
     flow_track_frames: usize,
     /// Milliseconds per stage so far, in the order of [`STAGES`].
     stage_ms: [f64; STAGES.len()],
+    /// The thread that prepares announced frames ([`Odometry::prefetch`]), started at the
+    /// first announcement.
+    preparer: Option<Preparer>,
+    /// No preparation thread could be started (or it ended): frames are prepared in `track`.
+    preparer_failed: bool,
 }
 
 /// The stages that [`GeometricOdometry`] times ([`Odometry::stage_ms`]), in pipeline order.
 #[derive(Clone, Copy)]
 enum Stage {
-    /// Grey u8 and f32 images.
-    Convert,
-    /// The padded pyramid and its gradients.
+    /// The grey images, the pyramid and its gradients (for a frame announced ahead
+    /// ([`Odometry::prefetch`]), the wait for the thread that built them).
     Pyramid,
     /// The [`FlowPrior`]'s flow (not reported without one).
     FlowPrior,
@@ -288,8 +293,7 @@ enum Stage {
 }
 
 /// The names of the [`Stage`]s, in their order.
-const STAGES: [&str; 8] = [
-    "convert",
+const STAGES: [&str; 7] = [
     "pyramid",
     "flow_prior",
     "lk_forward",
@@ -330,6 +334,8 @@ impl GeometricOdometry {
             flow_track_frames: 0,
             cfg,
             stage_ms: [0.0; STAGES.len()],
+            preparer: None,
+            preparer_failed: false,
         }
     }
 
@@ -348,26 +354,6 @@ impl GeometricOdometry {
     /// Number of live tracks.
     pub fn track_count(&self) -> usize {
         self.tracks.len()
-    }
-
-    fn images(frame: &Frame) -> Result<(Image<u8, 1>, Image<f32, 1>), OdometryError> {
-        let gray = frame.image.to_gray();
-        let size = ImageSize {
-            width: gray.width() as usize,
-            height: gray.height() as usize,
-        };
-        let err = |e: kornia_image::ImageError| OdometryError::Image {
-            index: frame.index,
-            message: e.to_string(),
-        };
-        let f: Vec<f32> = gray
-            .as_raw()
-            .iter()
-            .map(|&v| f32::from(v) / 255.0)
-            .collect();
-        let u8img = Image::new(size, gray.into_raw()).map_err(err)?;
-        let f32img = Image::new(size, f).map_err(err)?;
-        Ok((u8img, f32img))
     }
 
     /// Makes `frame` the reference with fresh corners and no 3-D points (the first frame, and
@@ -609,10 +595,26 @@ impl Odometry for GeometricOdometry {
         if let Some(p) = self.prior.as_mut() {
             p.prefetch(frame);
         }
+        if !self.preparer_failed {
+            let levels = self.cfg.lk_levels;
+            let preparer = match &mut self.preparer {
+                Some(p) => Some(p),
+                None => {
+                    self.preparer = Preparer::start(levels);
+                    self.preparer.as_mut()
+                }
+            };
+            // Without a thread (or with one that ended) the frames are prepared in `track`.
+            self.preparer_failed = !preparer.is_some_and(|p| p.announce(frame));
+            if self.preparer_failed {
+                self.preparer = None;
+            }
+        }
     }
 
     fn lookahead(&self) -> usize {
-        self.prior.as_ref().map_or(0, |p| p.lookahead())
+        // One frame ahead for its pyramid, more if the prior wants them.
+        self.prior.as_ref().map_or(0, |p| p.lookahead()).max(1)
     }
 
     fn stage_ms(&self) -> Vec<(&'static str, f64)> {
@@ -640,13 +642,14 @@ impl Odometry for GeometricOdometry {
         }
         self.intrinsics = Some(k);
         let mut t = std::time::Instant::now();
-        let (u8img, f32img) = Self::images(frame)?;
-        lap(&mut self.stage_ms[Stage::Convert as usize], &mut t);
-        let pyramid =
-            LkPyramid::new(f32img, self.cfg.lk_levels).map_err(|e| OdometryError::Image {
-                index: frame.index,
-                message: e.to_string(),
-            })?;
+        let announced = self.preparer.as_mut().and_then(|p| p.take(frame.index));
+        let Prepared {
+            gray: u8img,
+            pyramid,
+        } = match announced {
+            Some(prepared) => prepared?,
+            None => prepare(frame, self.cfg.lk_levels)?,
+        };
         lap(&mut self.stage_ms[Stage::Pyramid as usize], &mut t);
         let prior = match self.prior.as_mut() {
             Some(p) => p.flow_from_previous(frame)?,

@@ -19,6 +19,7 @@ mod geometric;
 #[cfg(feature = "learned")]
 mod learned;
 mod lk;
+mod prepare;
 mod two_view;
 mod window;
 
