@@ -34,7 +34,7 @@
 //! diagonals; a step is kept only if it lowers the robust cost.
 
 use crate::geometry::{Mat3, Se3, Vec3, Vec6, skew};
-use nalgebra::{DMatrix, DVector, Matrix2x3, Matrix2x6, Matrix3x6};
+use nalgebra::{DMatrix, DVector, Matrix2x3, Matrix2x6, Matrix3x6, Matrix6};
 
 /// One observation of a landmark in a keyframe.
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -193,8 +193,10 @@ pub fn solve(pb: &mut BundleProblem, params: &BundleParams) -> BundleReport {
     let nc = 6 * nfree;
     for _ in 0..params.max_iterations {
         report.iterations += 1;
-        // Accumulate the blocks of the normal equations.
-        let mut u = DMatrix::<f64>::zeros(nc, nc);
+        // Accumulate the blocks of the normal equations (`U` is block diagonal: one 6x6 block
+        // per free keyframe, in fixed-size matrices, which nalgebra multiplies and adds
+        // several times faster than views of a dynamic one).
+        let mut u = vec![Matrix6::<f64>::zeros(); nfree];
         let mut gc = DVector::<f64>::zeros(nc);
         let mut v = vec![Mat3::zeros(); np];
         let mut gx = vec![Vec3::zeros(); np];
@@ -214,17 +216,17 @@ pub fn solve(pb: &mut BundleProblem, params: &BundleParams) -> BundleReport {
             gx[o.point] += wt * jx.transpose() * rv;
             let c = cam_index[o.keyframe];
             if c != usize::MAX {
-                let jtj = wt * jc.transpose() * jc;
-                let mut blk = u.view_mut((6 * c, 6 * c), (6, 6));
-                blk += jtj;
+                u[c] += wt * jc.transpose() * jc;
                 let mut g = gc.rows_mut(6 * c, 6);
                 g += wt * jc.transpose() * rv;
                 w.push((c, o.point, (wt * jx.transpose() * jc)));
             }
         }
         // Damping and the inverse point blocks.
-        for i in 0..nc {
-            u[(i, i)] += lambda * u[(i, i)].max(1e-9);
+        for blk in &mut u {
+            for d in 0..6 {
+                blk[(d, d)] += lambda * blk[(d, d)].max(1e-9);
+            }
         }
         let mut v_inv = vec![Mat3::zeros(); np];
         for j in 0..np {
@@ -234,8 +236,13 @@ pub fn solve(pb: &mut BundleProblem, params: &BundleParams) -> BundleReport {
             }
             v_inv[j] = vj.try_inverse().unwrap_or_else(Mat3::zeros);
         }
-        // Schur complement: S = U - Σ W V⁻¹ Wᵀ, b = -g_c + Σ W V⁻¹ g_x.
-        let mut s = u;
+        // Schur complement: S = U - Σ W V⁻¹ Wᵀ, b = -g_c + Σ W V⁻¹ g_x, in 6x6 blocks;
+        // only the blocks on and below the diagonal (the ones the Cholesky factorisation
+        // reads), the upper ones mirrored.
+        let mut blocks_s = vec![Matrix6::<f64>::zeros(); nfree * nfree];
+        for (c, blk) in u.iter().enumerate() {
+            blocks_s[c * nfree + c] = *blk;
+        }
         let mut b = -gc;
         // Group the W blocks by point.
         let mut by_point: Vec<Vec<(usize, Matrix3x6<f64>)>> = vec![Vec::new(); np];
@@ -247,11 +254,21 @@ pub fn solve(pb: &mut BundleProblem, params: &BundleParams) -> BundleReport {
             for (ca, wa) in blocks {
                 // wa is 3x6 (= W_ajᵀ); W_aj V⁻¹ = waᵀ V⁻¹ (6x3).
                 let wv = wa.transpose() * v_inv[j];
-                let mut bb = b.rows_mut(6 * ca, 6);
+                let mut bb = b.fixed_rows_mut::<6>(6 * ca);
                 bb += wv * gx[j];
-                for (cb, wb) in blocks {
-                    let mut blk = s.view_mut((6 * ca, 6 * cb), (6, 6));
-                    blk -= wv * wb;
+                for (cb, wb) in blocks.iter().filter(|(cb, _)| cb <= ca) {
+                    blocks_s[ca * nfree + cb] -= wv * wb;
+                }
+            }
+        }
+        let mut s = DMatrix::<f64>::zeros(nc, nc);
+        for ca in 0..nfree {
+            for cb in 0..=ca {
+                let blk = &blocks_s[ca * nfree + cb];
+                s.fixed_view_mut::<6, 6>(6 * ca, 6 * cb).copy_from(blk);
+                if cb != ca {
+                    s.fixed_view_mut::<6, 6>(6 * cb, 6 * ca)
+                        .copy_from(&blk.transpose());
                 }
             }
         }
