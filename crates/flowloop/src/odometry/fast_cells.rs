@@ -62,9 +62,17 @@ pub(crate) fn fast_cells(
                 }
             }
             if !rows.is_empty() {
-                for ([y, x], r) in
-                    fast_detect_rows_u8(image, t_norm, cfg.arc_length, cfg.border, rows)
-                {
+                // One band of cells per task on all cores, the corners in scan order.
+                use rayon::prelude::*;
+                let bands: Vec<std::ops::Range<usize>> = (start..cy)
+                    .map(|b| (b * cell).max(rows.start)..((b + 1) * cell).min(rows.end))
+                    .filter(|r| !r.is_empty())
+                    .collect();
+                let corners: Vec<Vec<([usize; 2], f32)>> = bands
+                    .into_par_iter()
+                    .map(|r| fast_detect_rows_u8(image, t_norm, cfg.arc_length, cfg.border, r))
+                    .collect();
+                for ([y, x], r) in corners.into_iter().flatten() {
                     let id = (y / cell) * nx + x / cell;
                     // kornia's column bounds of a cell: [max(x0, margin), min(x1, w - margin)).
                     if x >= margin && x < w.saturating_sub(margin) && pending[id] {
