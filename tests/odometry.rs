@@ -236,17 +236,20 @@ fn drift_and_ate(fixture: &str, frames: usize, seed: u64) -> (f64, f64, f64) {
 }
 
 /// KITTI 07 frames 0-499 (329 m of real driving, lossy video), no ground-truth scale, the
-/// median over RANSAC seeds 0-4: one seed is one draw of a chaotic scale chain. Measured
-/// (release build, `flowloop run kitti ... --loop-closure none` and `flowloop eval`, which
-/// chain the same estimates): t_rel 5.81 %, r_rel 1.96 deg/100 m, Sim(3) ATE 4.78 m (medians;
-/// seeds 0-9: t_rel 4.6-8.6 %, median 6.9 %). Before the spaced references, 16-pixel cells and
-/// the window were the defaults: 12.35 %, 1.65 deg/100 m, 10.09 m (seeds 0-9: 4.8-26.9 %,
-/// median 14.1 %); OpenCV LK + 5-point with unit steps: 8.61 %, 6.96 m in
-/// `benches/vo_vs_opencv.sh`. Bounds: the measured medians plus about 20 %.
+/// median over RANSAC seeds 0-19: one seed is one draw of a chaotic scale chain, and five
+/// draws were not enough. Measured (release build, `flowloop run kitti ... --loop-closure
+/// none` and `flowloop eval`, which chain the same estimates), medians over seeds 0-19 (the
+/// upper one): t_rel 8.01 %, r_rel 1.83 deg/100 m, Sim(3) ATE 6.43 m. With kornia's LK, whose
+/// tracks the own kernel (module `odometry::lk`) reproduces to 1e-3 px: t_rel 7.89 %, ATE
+/// 6.31 m; the float rounding alone moves single seeds from 4.8 to 6.3 % or from 28.6 to
+/// 8.0 %, and kornia's seeds 0-4 had drawn 5.81 % (seeds 0-9: 6.9 %).
+/// Before the spaced references, 16-pixel cells and the window were the defaults: 12.35 %
+/// over seeds 0-4 (seeds 0-9: median 14.1 %); OpenCV LK + 5-point with unit steps: 8.61 %,
+/// 6.96 m in `benches/vo_vs_opencv.sh`. Bounds: the measured medians plus about 15 %.
 #[test]
-#[ignore = "5 x 500 frames: run in release (cargo test --release --test odometry -- --ignored)"]
+#[ignore = "20 x 500 frames: run in release (cargo test --release --test odometry -- --ignored)"]
 fn kitti_07_drift_stays_below_the_measured_bounds() {
-    let mut runs: Vec<(f64, f64, f64)> = (0..5)
+    let mut runs: Vec<(f64, f64, f64)> = (0..20)
         .map(|seed| drift_and_ate("kitti/07-video-0-499", 500, seed))
         .collect();
     let median = |runs: &mut Vec<(f64, f64, f64)>, f: fn(&(f64, f64, f64)) -> f64| {
@@ -257,11 +260,11 @@ fn kitti_07_drift_stays_below_the_measured_bounds() {
     let t_rel = median(&mut runs, |r| r.0);
     let r_rel = median(&mut runs, |r| r.1);
     let ate = median(&mut runs, |r| r.2);
-    eprintln!("KITTI 07, seeds 0-4: {runs:.2?}");
+    eprintln!("KITTI 07, seeds 0-19: {runs:.2?}");
     eprintln!("medians: t_rel {t_rel:.2} %, r_rel {r_rel:.2} deg/100 m, Sim(3) ATE {ate:.2} m");
-    assert!(t_rel < 7.0, "median t_rel {t_rel} %");
-    assert!(r_rel < 2.4, "median r_rel {r_rel} deg/100 m");
-    assert!(ate < 5.8, "median ATE {ate} m");
+    assert!(t_rel < 9.2, "median t_rel {t_rel} %");
+    assert!(r_rel < 2.1, "median r_rel {r_rel} deg/100 m");
+    assert!(ate < 7.4, "median ATE {ate} m");
 }
 
 /// The ground-truth flow from the previous frame, rendered from the synthetic world: the
