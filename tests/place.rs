@@ -1632,12 +1632,15 @@ mod pipeline_loop {
             "  closer memory {:.0} B/keyframe",
             r.closer_bytes_per_keyframe
         );
-        // One lap: the only revisit keyframes are the last four, 1-5 m beside the start and up
-        // to 23 degrees off it; the corners see the same facades from across a block and must
-        // not close. Measured (release, without ground-truth scale): 4 of 4 closed with either
-        // closer, two of them by the nearby candidates (`LoopCloserParams::nearby_candidates`)
-        // that appearance ranks below the top 5; without those, 2 of 4.
-        assert!(r.report.findable >= 4, "{:?}", r.report);
+        // One lap: the only revisit keyframes are the last three or four (which keyframes the
+        // odometry makes there decides), 1-5 m beside the start and up to 23 degrees off it;
+        // the corners see the same facades from across a block and must not close. Measured
+        // (release, without ground-truth scale): 3 of 3 closed with either closer since the
+        // own LK kernel (commit e84b6cd); 4 of 4 before it, two of them by the nearby
+        // candidates (`LoopCloserParams::nearby_candidates`) that appearance ranks below the
+        // top 5, and 2 of 4 without those. The bar: at least 3 closed, all correct.
+        assert!(r.report.findable >= 3, "{:?}", r.report);
+        assert!(r.report.found >= 3, "{:?}", r.report);
         assert!(r.report.found + 1 >= r.report.findable, "{:?}", r.report);
         assert_eq!(r.report.precision, Some(1.0), "{:?}", r.report);
         // About 2,250 ORB keypoints at 640x480 (56 B each) and the descriptor.
