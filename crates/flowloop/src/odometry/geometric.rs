@@ -265,11 +265,18 @@ pub struct GeometricOdometry {
     flow_track_frames: usize,
     /// Milliseconds per stage so far, in the order of [`STAGES`].
     stage_ms: [f64; STAGES.len()],
-    /// The thread that prepares announced frames ([`Odometry::prefetch`]), started at the
-    /// first announcement.
-    preparer: Option<Preparer>,
-    /// No preparation thread could be started (or it ended): frames are prepared in `track`.
-    preparer_failed: bool,
+    /// The thread that prepares announced frames ([`Odometry::prefetch`]).
+    preparer: Preparation,
+}
+
+/// Where [`GeometricOdometry`] prepares its frames.
+enum Preparation {
+    /// No frame announced yet: the thread starts at the first announcement.
+    NotStarted,
+    /// The thread prepares the announced frames.
+    Running(Preparer),
+    /// No thread could be started, or it ended: every frame is prepared in `track`.
+    Unavailable,
 }
 
 /// The stages that [`GeometricOdometry`] times ([`Odometry::stage_ms`]), in pipeline order.
@@ -334,8 +341,7 @@ impl GeometricOdometry {
             flow_track_frames: 0,
             cfg,
             stage_ms: [0.0; STAGES.len()],
-            preparer: None,
-            preparer_failed: false,
+            preparer: Preparation::NotStarted,
         }
     }
 
@@ -595,20 +601,14 @@ impl Odometry for GeometricOdometry {
         if let Some(p) = self.prior.as_mut() {
             p.prefetch(frame);
         }
-        if !self.preparer_failed {
-            let levels = self.cfg.lk_levels;
-            let preparer = match &mut self.preparer {
-                Some(p) => Some(p),
-                None => {
-                    self.preparer = Preparer::start(levels);
-                    self.preparer.as_mut()
-                }
-            };
-            // Without a thread (or with one that ended) the frames are prepared in `track`.
-            self.preparer_failed = !preparer.is_some_and(|p| p.announce(frame));
-            if self.preparer_failed {
-                self.preparer = None;
-            }
+        if matches!(self.preparer, Preparation::NotStarted) {
+            self.preparer = Preparer::start(self.cfg.lk_levels)
+                .map_or(Preparation::Unavailable, Preparation::Running);
+        }
+        if let Preparation::Running(p) = &mut self.preparer
+            && !p.announce(frame)
+        {
+            self.preparer = Preparation::Unavailable;
         }
     }
 
@@ -642,7 +642,10 @@ impl Odometry for GeometricOdometry {
         }
         self.intrinsics = Some(k);
         let mut t = std::time::Instant::now();
-        let announced = self.preparer.as_mut().and_then(|p| p.take(frame.index));
+        let announced = match &mut self.preparer {
+            Preparation::Running(p) => p.take(frame.index),
+            Preparation::NotStarted | Preparation::Unavailable => None,
+        };
         let Prepared {
             gray: u8img,
             pyramid,
