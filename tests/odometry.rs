@@ -10,13 +10,27 @@ use flowloop::geometry::Se3;
 use flowloop::input::KittiSequence;
 use flowloop::odometry::{GeometricConfig, GeometricOdometry, Odometry, ScaleSource};
 
-/// Chains the estimates into `world_from_cam` per frame, starting at the first ground-truth pose.
+/// What [`run_counted`] counted: measured steps, new references, road measurements.
+struct Counts {
+    measured: usize,
+    references: usize,
+    road: usize,
+}
+
+/// Chains the estimates into `world_from_cam` per frame, starting at the first ground-truth
+/// pose; also returns the number of measured steps.
 fn run(frames: usize, cfg: GeometricConfig) -> (Vec<Se3>, Vec<Se3>, usize) {
+    let (est, gt, counts) = run_counted(frames, cfg);
+    (est, gt, counts.measured)
+}
+
+/// [`run`] with all its counts.
+fn run_counted(frames: usize, cfg: GeometricConfig) -> (Vec<Se3>, Vec<Se3>, Counts) {
     let seq = KittiSequence::open(&shared_data("kitti/00-first100"), 0).unwrap();
     let mut odo = GeometricOdometry::new(cfg);
     let mut est: Vec<Se3> = Vec::new();
     let mut gt = Vec::new();
-    let mut measured = 0;
+    let (mut measured, mut references) = (0, 0);
     for frame in seq.take(frames) {
         let frame = frame.unwrap();
         gt.push(frame.world_from_cam.unwrap());
@@ -26,12 +40,22 @@ fn run(frames: usize, cfg: GeometricConfig) -> (Vec<Se3>, Vec<Se3>, usize) {
                 if e.scale != ScaleSource::None {
                     measured += 1;
                 }
+                references += usize::from(e.new_reference);
                 let w = est[e.reference.get()] * e.ref_from_cur;
                 est.push(w);
             }
         }
     }
-    (est, gt, measured)
+    let road = odo.road_measurements();
+    (
+        est,
+        gt,
+        Counts {
+            measured,
+            references,
+            road,
+        },
+    )
 }
 
 fn rot_err_deg(a: &Se3, b: &Se3) -> f64 {
@@ -206,16 +230,22 @@ fn chain<E: std::fmt::Debug>(
     (gt, est)
 }
 
-/// Sim(3)-aligned KITTI drift and ATE of the geometric backend on a whole fixture, with the
-/// RANSAC seed `seed`.
-fn drift_and_ate(fixture: &str, frames: usize, seed: u64) -> (f64, f64, f64) {
+/// The configuration of `flowloop run kitti`: the defaults with KITTI's camera height (the
+/// road scale), RANSAC seed `seed`.
+fn kitti_config(seed: u64) -> GeometricConfig {
+    GeometricConfig {
+        seed,
+        camera_height: Some(flowloop::input::KITTI_CAMERA_HEIGHT),
+        ..GeometricConfig::default()
+    }
+}
+
+/// Sim(3)-aligned KITTI drift and ATE of the geometric backend `cfg` on a whole fixture.
+fn drift_and_ate(fixture: &str, frames: usize, cfg: GeometricConfig) -> (f64, f64, f64) {
     use flowloop::eval::{Alignment, EvalConfig, Metric, MetricResult, evaluate_trajectories};
     use flowloop::geometry::Trajectory;
     let seq = KittiSequence::open(&shared_data(fixture), 0).unwrap();
-    let mut odo = GeometricOdometry::new(GeometricConfig {
-        seed,
-        ..GeometricConfig::default()
-    });
+    let mut odo = GeometricOdometry::new(cfg);
     let (gt, est) = chain(&mut odo, seq.take(frames));
     let (r, e) = (Trajectory::from_poses(gt), Trajectory::from_poses(est));
     let run = |metric| {
@@ -235,36 +265,117 @@ fn drift_and_ate(fixture: &str, frames: usize, seed: u64) -> (f64, f64, f64) {
     (d.t_rel_percent, d.r_rel_deg_per_100m, a.stats.rmse)
 }
 
-/// KITTI 07 frames 0-499 (329 m of real driving, lossy video), no ground-truth scale, the
-/// median over RANSAC seeds 0-19: one seed is one draw of a chaotic scale chain, and five
-/// draws were not enough. Measured (release build, `flowloop run kitti ... --loop-closure
-/// none` and `flowloop eval`, which chain the same estimates), medians over seeds 0-19 (the
-/// upper one): t_rel 8.01 %, r_rel 1.83 deg/100 m, Sim(3) ATE 6.43 m. With kornia's LK, whose
-/// tracks the own kernel (module `odometry::lk`) reproduces to 1e-3 px: t_rel 7.89 %, ATE
-/// 6.31 m; the float rounding alone moves single seeds from 4.8 to 6.3 % or from 28.6 to
-/// 8.0 %, and kornia's seeds 0-4 had drawn 5.81 % (seeds 0-9: 6.9 %).
-/// Before the spaced references, 16-pixel cells and the window were the defaults: 12.35 %
-/// over seeds 0-4 (seeds 0-9: median 14.1 %); OpenCV LK + 5-point with unit steps: 8.61 %,
-/// 6.96 m in `benches/vo_vs_opencv.sh`. Bounds: the measured medians plus about 15 %.
-#[test]
-#[ignore = "20 x 500 frames: run in release (cargo test --release --test odometry -- --ignored)"]
-fn kitti_07_drift_stays_below_the_measured_bounds() {
-    let mut runs: Vec<(f64, f64, f64)> = (0..20)
-        .map(|seed| drift_and_ate("kitti/07-video-0-499", 500, seed))
-        .collect();
-    let median = |runs: &mut Vec<(f64, f64, f64)>, f: fn(&(f64, f64, f64)) -> f64| {
+/// KITTI 07 with the road scale, medians over RANSAC seeds 0-19 (measured: t_rel 2.11 %,
+/// r_rel 1.28 deg/100 m, Sim(3) ATE 1.57 m) plus about 15 %.
+const T_REL_07_ROAD: f64 = 2.45;
+const R_REL_07_ROAD: f64 = 1.5;
+const ATE_07_ROAD: f64 = 1.8;
+/// KITTI 00 frames 0-99 with the road scale, median Sim(3) ATE over RANSAC seeds 0-2
+/// (measured: 0.179 / 0.231 / 0.182 m, alignment scales 1.015-1.024) plus about 15 %.
+const ATE_00_ROAD: f64 = 0.21;
+
+/// The median of each of the three numbers of `runs`.
+fn medians(runs: &[(f64, f64, f64)]) -> (f64, f64, f64) {
+    let median = |f: fn(&(f64, f64, f64)) -> f64| {
         let mut v: Vec<f64> = runs.iter().map(f).collect();
         v.sort_by(f64::total_cmp);
         v[v.len() / 2]
     };
-    let t_rel = median(&mut runs, |r| r.0);
-    let r_rel = median(&mut runs, |r| r.1);
-    let ate = median(&mut runs, |r| r.2);
-    eprintln!("KITTI 07, seeds 0-19: {runs:.2?}");
+    (median(|r| r.0), median(|r| r.1), median(|r| r.2))
+}
+
+/// KITTI 07 frames 0-499 (329 m of real driving, lossy video), no ground-truth scale, as
+/// `flowloop run kitti` runs it (the road scale with KITTI's 1.65 m camera height), the
+/// median over RANSAC seeds 0-19: one seed is one draw of a chaotic scale chain, and five
+/// draws were not enough. Measured (release build, `flowloop run kitti ... --loop-closure
+/// none` and `flowloop eval`, which chain the same estimates), medians over seeds 0-19 (the
+/// upper one): [`T_REL_07_ROAD`]'s docs. Without the road, the window's map scale gives
+/// 8.01 % (the next test).
+#[test]
+#[ignore = "20 x 500 frames: run in release (cargo test --release --test odometry -- --ignored)"]
+fn kitti_07_drift_with_the_road_scale_stays_below_the_measured_bounds() {
+    let runs: Vec<(f64, f64, f64)> = (0..20)
+        .map(|seed| drift_and_ate("kitti/07-video-0-499", 500, kitti_config(seed)))
+        .collect();
+    let (t_rel, r_rel, ate) = medians(&runs);
+    eprintln!("KITTI 07 with the road scale, seeds 0-19: {runs:.2?}");
+    eprintln!("medians: t_rel {t_rel:.2} %, r_rel {r_rel:.2} deg/100 m, Sim(3) ATE {ate:.2} m");
+    assert!(t_rel < T_REL_07_ROAD, "median t_rel {t_rel} %");
+    assert!(r_rel < R_REL_07_ROAD, "median r_rel {r_rel} deg/100 m");
+    assert!(ate < ATE_07_ROAD, "median ATE {ate} m");
+}
+
+/// KITTI 07 as above without a camera height: the map's scale (the sliding window) alone.
+/// Medians over seeds 0-19: t_rel 8.01 %, r_rel 1.83 deg/100 m, Sim(3) ATE 6.43 m. With
+/// kornia's LK, whose tracks the own kernel (module `odometry::lk`) reproduces to 1e-3 px:
+/// t_rel 7.89 %, ATE 6.31 m; the float rounding alone moves single seeds from 4.8 to 6.3 % or
+/// from 28.6 to 8.0 %, and kornia's seeds 0-4 had drawn 5.81 % (seeds 0-9: 6.9 %). Before the
+/// spaced references, 16-pixel cells and the window were the defaults: 12.35 % over seeds
+/// 0-4 (seeds 0-9: median 14.1 %); OpenCV LK + 5-point with unit steps: 8.61 %, 6.96 m in
+/// `benches/vo_vs_opencv.sh`.
+#[test]
+#[ignore = "20 x 500 frames: run in release (cargo test --release --test odometry -- --ignored)"]
+fn kitti_07_drift_without_the_road_stays_below_the_measured_bounds() {
+    let runs: Vec<(f64, f64, f64)> = (0..20)
+        .map(|seed| {
+            let cfg = GeometricConfig {
+                seed,
+                ..GeometricConfig::default()
+            };
+            drift_and_ate("kitti/07-video-0-499", 500, cfg)
+        })
+        .collect();
+    let (t_rel, r_rel, ate) = medians(&runs);
+    eprintln!("KITTI 07 without the road, seeds 0-19: {runs:.2?}");
     eprintln!("medians: t_rel {t_rel:.2} %, r_rel {r_rel:.2} deg/100 m, Sim(3) ATE {ate:.2} m");
     assert!(t_rel < 9.2, "median t_rel {t_rel} %");
     assert!(r_rel < 2.1, "median r_rel {r_rel} deg/100 m");
     assert!(ate < 7.4, "median ATE {ate} m");
+}
+
+/// KITTI 00 frames 0-99 as `flowloop run kitti` runs them (the road scale): the trajectory is
+/// in metres (the Sim(3) alignment's scale near 1) and its Sim(3) ATE stays below the
+/// measured bound, median over RANSAC seeds 0-2 (see the assertions' comments; without the
+/// road, the window's map scale gave a median of 0.286 m over seeds 0-19).
+#[test]
+fn kitti_00_road_scale_is_metric_and_beats_the_map_scale() {
+    use flowloop::eval::{Alignment, EvalConfig, MetricResult, evaluate_trajectories};
+    use flowloop::geometry::Trajectory;
+    let runs: Vec<(f64, f64)> = (0..3)
+        .map(|seed| {
+            let (est, gt, counts) = run_counted(100, kitti_config(seed));
+            // The road measured most steps between references (the run's 30-odd).
+            let Counts {
+                references, road, ..
+            } = counts;
+            eprintln!("seed {seed}: the road measured {road} of {references} references");
+            assert!(
+                4 * road >= 3 * references,
+                "road measured {road} of {references} references"
+            );
+            let cfg = EvalConfig {
+                alignment: Alignment::Sim3,
+                ..EvalConfig::default()
+            };
+            let e = evaluate_trajectories(
+                &Trajectory::from_poses(gt),
+                &Trajectory::from_poses(est),
+                &cfg,
+            )
+            .unwrap();
+            let MetricResult::Errors(a) = e.result else {
+                panic!("not an error series")
+            };
+            (a.stats.rmse, e.alignment.scale)
+        })
+        .collect();
+    eprintln!("KITTI 00 with the road scale, seeds 0-2 (ATE m, alignment scale): {runs:.3?}");
+    let mut ate: Vec<f64> = runs.iter().map(|r| r.0).collect();
+    ate.sort_by(f64::total_cmp);
+    assert!(ate[1] < ATE_00_ROAD, "median ATE {} m", ate[1]);
+    for (_, scale) in &runs {
+        assert!((scale - 1.0).abs() < 0.1, "alignment scale {scale}");
+    }
 }
 
 /// The ground-truth flow from the previous frame, rendered from the synthetic world: the
@@ -356,7 +467,7 @@ fn a_true_flow_prior_carries_the_tracks_through_large_displacements() {
     let sparse = GeometricConfig {
         cell_size: 32,
         reference_parallax: 0.0,
-        window_keyframes: 0,
+        window_keyframes: Some(0),
         ..GeometricConfig::default()
     };
     let (without, _) = fast_route_ate(&sparse, false);

@@ -3,7 +3,9 @@
 use anyhow::{Context, Result};
 use flowloop::eval;
 use flowloop::formats::PoseFormat;
-use flowloop::input::{FrameSource, ImageFolder, KittiSequence, TartanAirSequence};
+use flowloop::input::{
+    FrameSource, ImageFolder, KITTI_CAMERA_HEIGHT, KittiSequence, TartanAirSequence,
+};
 use flowloop::output::{TrajectoryObserver, TrajectoryObserverHandle};
 use flowloop::pipeline::{
     LoopClosureKind, OdometryKind, ReadAhead, SlamBuilder, SlamConfig, evaluate_run,
@@ -54,6 +56,13 @@ pub struct Args {
     /// KITTI camera (0-3).
     #[arg(long, default_value_t = 0)]
     camera: usize,
+    /// Height of the camera above a flat road, metres: the geometric backend measures every
+    /// keyframe step's length from the road's image motion, so the trajectory is metric and
+    /// its scale does not drift (`[geometric] camera_height`; 0 turns it off). Default for
+    /// `kitti`: 1.65 m (KITTI's car), unless --config sets a height; for the other sources:
+    /// none.
+    #[arg(long)]
+    camera_height: Option<f64>,
     /// Calibration file for `folder` (fx fy cx cy [k1 k2 p1 p2 [k3]]).
     #[arg(long)]
     calib: Option<PathBuf>,
@@ -299,6 +308,14 @@ pub fn run(a: Args) -> Result<()> {
         config.loop_closure = l;
     }
     config.ground_truth_scale |= a.gt_scale;
+    if let Some(h) = a.camera_height {
+        if !(h.is_finite() && h >= 0.0) {
+            anyhow::bail!("--camera-height {h}: a height in metres >= 0 is needed");
+        }
+        config.geometric.camera_height = Some(h);
+    } else if matches!(a.source, SourceKind::Kitti) && config.geometric.camera_height.is_none() {
+        config.geometric.camera_height = Some(KITTI_CAMERA_HEIGHT);
+    }
     let source = open_source(&a)?;
     let total = source
         .len_hint()

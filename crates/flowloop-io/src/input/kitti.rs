@@ -86,6 +86,10 @@ impl KittiCalibration {
     }
 }
 
+/// Height of the KITTI recording car's cameras above the road, metres (the sensor setup of
+/// Geiger et al., "Vision meets robotics: the KITTI dataset", IJRR 2013, Fig. 3).
+pub const KITTI_CAMERA_HEIGHT: f64 = 1.65;
+
 /// A KITTI odometry sequence read frame by frame from one camera.
 #[derive(Debug)]
 pub struct KittiSequence {

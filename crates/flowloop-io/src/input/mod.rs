@@ -21,7 +21,7 @@ pub use self::mcap::{
 pub use crate::ids::FrameIndex;
 pub use frame::{Frame, FrameImage};
 pub use image_dir::{ImageFolder, read_calibration_file};
-pub use kitti::{KittiCalibration, KittiSequence};
+pub use kitti::{KITTI_CAMERA_HEIGHT, KittiCalibration, KittiSequence};
 pub use tartanair::TartanAirSequence;
 
 use crate::formats::FormatError;

@@ -40,7 +40,11 @@
 //!    with ground truth and [`GeometricConfig::ground_truth_scale`] the true length is used;
 //!    then a sliding-window bundle adjustment ([`GeometricConfig::window_keyframes`]) refines
 //!    the step against the landmarks of the last references, with the two oldest held, so the
-//!    map carries the scale (module `odometry::window`);
+//!    map carries the scale (module `odometry::window`). For a camera on a ground vehicle
+//!    ([`GeometricConfig::camera_height`]) every new reference instead measures its step's
+//!    length in metres from the road's image motion (module `odometry::ground`) and moves
+//!    the chain's scale towards it, so the scale does not drift (the window is then off by
+//!    default: measured, it no longer pays);
 //! 5. the frame becomes the new reference once its median displacement from the reference
 //!    reaches [`GeometricConfig::reference_parallax`] (a fraction of the image width), when
 //!    the reference has no 3-D points yet, or when half of the reference's tracks are lost; a
@@ -54,6 +58,7 @@
 //! [`Odometry::stage_ms`] reports the time of each stage (images and pyramid, LK forward and
 //! backward, 5-point, scale, detection).
 
+use super::ground::{RoadAligner, RoadMiss, RoadParams};
 use super::lk::{LkError, LkParams, LkPyramid, track as lk_track};
 use super::prepare::{Prepared, Preparer, prepare};
 use super::two_view::{TwoViewParams, relative_pose_5pt};
@@ -118,14 +123,53 @@ pub struct GeometricConfig {
     /// RANSAC seed.
     pub seed: u64,
     /// References in the sliding-window bundle adjustment (0: none, the step's scale is the
-    /// median depth ratio alone); see the `odometry::window` docs. With the defaults' spaced
+    /// median depth ratio alone); see the `odometry::window` docs. Unset (the default): 8
+    /// without a [`GeometricConfig::camera_height`], none with one. With the defaults' spaced
     /// references and 16-pixel cells, 8 of them take KITTI 07 frames 0-499 from a median
     /// t_rel of 14.1 % (no window, every measured frame a reference, 32-pixel cells) to 6.9 %
     /// over RANSAC seeds 0-9, but raise KITTI 00 frames 0-99's median Sim(3) ATE from 0.24 to
-    /// 0.28 m.
-    pub window_keyframes: usize,
+    /// 0.28 m. With the road's scale the window no longer pays: on RANSAC seeds 0-7, KITTI 00
+    /// 0.26 m with it against 0.18 m without, KITTI 07 t_rel 2.55 % against 2.43 %, and it
+    /// costs 1-2 ms per frame.
+    pub window_keyframes: Option<usize>,
     /// Huber width of the window's reprojection error, pixels.
     pub window_huber_px: f64,
+    /// Height of the camera above a flat road, metres, for a camera on a ground vehicle
+    /// (unset or 0, the default: no road scale). With a height, every new reference measures
+    /// its step's length in metres from the road's image motion (module `odometry::ground`):
+    /// the first measurement sets the chain's unit to metres, and every later one moves the
+    /// chain's scale towards it by [`GeometricConfig::ground_gain`], so the monocular scale
+    /// does not drift. `flowloop run kitti` sets KITTI's 1.65 m unless the configuration sets
+    /// a height.
+    pub camera_height: Option<f64>,
+    /// Fraction of the log-scale error measured by the road that is corrected at each
+    /// reference (0..=1; at most 10 % per reference). The road's measurement of one step
+    /// scatters by about 7 % (KITTI 07 with ground-truth motion), the chain's scale drifts by
+    /// about 1 % per reference without it.
+    pub ground_gain: f64,
+}
+
+/// References in the window when [`GeometricConfig::window_keyframes`] is unset and there is
+/// no road scale.
+const DEFAULT_WINDOW_KEYFRAMES: usize = 8;
+
+impl GeometricConfig {
+    /// The camera's height above the road when the road scale is on
+    /// ([`GeometricConfig::camera_height`] set and positive).
+    pub fn road_height(&self) -> Option<f64> {
+        self.camera_height.filter(|h| *h > 0.0 && h.is_finite())
+    }
+
+    /// References in the sliding window ([`GeometricConfig::window_keyframes`], or its
+    /// default: 8 without a road scale, 0 with one).
+    pub fn window_size(&self) -> usize {
+        self.window_keyframes
+            .unwrap_or(if self.road_height().is_some() {
+                0
+            } else {
+                DEFAULT_WINDOW_KEYFRAMES
+            })
+    }
 }
 
 impl Default for GeometricConfig {
@@ -146,8 +190,10 @@ impl Default for GeometricConfig {
             min_scale_tracks: 12,
             ground_truth_scale: false,
             seed: 0,
-            window_keyframes: 8,
+            window_keyframes: None,
             window_huber_px: 1.5,
+            camera_height: None,
+            ground_gain: 0.45,
         }
     }
 }
@@ -263,6 +309,8 @@ pub struct GeometricOdometry {
     flow_tracks: Vec<Track>,
     /// Frames whose motion was measured with the flow tracks (the LK tracks alone failed).
     flow_track_frames: usize,
+    /// The road scale ([`GeometricConfig::camera_height`]).
+    road: RoadScale,
     /// Milliseconds per stage so far, in the order of [`STAGES`].
     stage_ms: [f64; STAGES.len()],
     /// The thread that prepares announced frames ([`Odometry::prefetch`]).
@@ -313,6 +361,102 @@ const STAGES: [&str; 7] = [
 /// Spacing of the flow tracks' grid, pixels (module docs, step 2).
 const FLOW_TRACK_SPACING_PX: usize = 16;
 
+/// Largest change of the chain's scale by one reference's road measurement.
+const MAX_ROAD_FACTOR: f64 = 1.1;
+/// References in a row whose road lies outside the wide search around the chain's scale,
+/// after which the unit is measured afresh.
+const ROAD_REANCHOR_MISSES: usize = 4;
+/// Once the unit is set, the road's `rho` is searched within this factor of the chain's
+/// ([`ROAD_WIDE_SEARCH_FACTOR`] where the answer lies outside).
+const ROAD_SEARCH_FACTOR: f64 = 1.4;
+/// The second search's factor.
+const ROAD_WIDE_SEARCH_FACTOR: f64 = 2.5;
+/// The range of `rho` (step over camera height) scanned while the unit is unknown.
+const ROAD_SCAN: (f64, f64) = (0.01, 4.0);
+
+/// The road scale's state ([`GeometricConfig::camera_height`], module `odometry::ground`).
+#[derive(Debug, Default)]
+struct RoadScale {
+    /// The chain is in metres.
+    anchored: bool,
+    /// References in a row whose road lay outside the searches around the chain's scale.
+    misses: usize,
+    /// References whose scale the road measured.
+    measured: usize,
+}
+
+impl RoadScale {
+    /// The factor by which to scale the chain at a new reference with the step
+    /// `cur_from_ref` (chain units), for a camera `height` metres above the road: the first
+    /// measurement sets the unit (the chain is then in metres), every later one moves the
+    /// scale by `(metric step / chain step)^gain`, at most [`MAX_ROAD_FACTOR`]. 1 when the
+    /// road gives no measurement.
+    #[allow(clippy::too_many_arguments)]
+    fn correction(
+        &mut self,
+        reference: &LkPyramid,
+        current: &LkPyramid,
+        k: &PinholeIntrinsics,
+        cur_from_ref: &Se3,
+        height: f64,
+        gain: f64,
+    ) -> f64 {
+        let step = cur_from_ref.translation.norm();
+        if !(step > 1e-12 && step.is_finite()) {
+            return 1.0;
+        }
+        let direction = cur_from_ref.translation / step;
+        let Some(road) = RoadAligner::new(
+            reference,
+            current,
+            k,
+            &cur_from_ref.rotation,
+            &direction,
+            &RoadParams::default(),
+        ) else {
+            return 1.0;
+        };
+        let fit = if self.anchored {
+            // Around the chain's scale; where the road lies outside that, a wider search.
+            let prediction = step / height;
+            match road.best_rho(prediction, ROAD_SEARCH_FACTOR) {
+                Err(RoadMiss::Edge) => road.best_rho(prediction, ROAD_WIDE_SEARCH_FACTOR),
+                fit => fit,
+            }
+        } else {
+            // The unit is unknown: a scan of a wide range, then a search around its answer.
+            road.scan(ROAD_SCAN.0, ROAD_SCAN.1)
+                .and_then(|rho| road.best_rho(rho, ROAD_SEARCH_FACTOR))
+        };
+        let rho = match fit {
+            Ok((rho, _)) => rho,
+            Err(RoadMiss::Edge) if self.anchored => {
+                // The chain's scale is more than the wide search's factor off: after a few
+                // such references in a row, the unit is measured afresh.
+                self.misses += 1;
+                if self.misses >= ROAD_REANCHOR_MISSES {
+                    self.anchored = false;
+                    self.misses = 0;
+                }
+                return 1.0;
+            }
+            Err(_) => return 1.0,
+        };
+        self.misses = 0;
+        let ratio = rho * height / step;
+        if !(ratio.is_finite() && ratio > 0.0) {
+            return 1.0;
+        }
+        self.measured += 1;
+        if !self.anchored {
+            self.anchored = true;
+            return ratio;
+        }
+        let max = MAX_ROAD_FACTOR.ln();
+        (gain.clamp(0.0, 1.0) * ratio.ln()).clamp(-max, max).exp()
+    }
+}
+
 /// Adds the milliseconds since `*t` to `acc`, and restarts `*t`.
 fn lap(acc: &mut f64, t: &mut std::time::Instant) {
     let now = std::time::Instant::now();
@@ -334,11 +478,13 @@ impl GeometricOdometry {
             ref_from_last: Se3::identity(),
             tracks_at_reference: 0,
             next_id: 0,
-            window: (cfg.window_keyframes > 0)
-                .then(|| Window::new(cfg.window_keyframes, cfg.window_huber_px)),
+            window: Some(cfg.window_size())
+                .filter(|&n| n > 0)
+                .map(|n| Window::new(n, cfg.window_huber_px)),
             prior: None,
             flow_tracks: Vec::new(),
             flow_track_frames: 0,
+            road: RoadScale::default(),
             cfg,
             stage_ms: [0.0; STAGES.len()],
             preparer: Preparation::NotStarted,
@@ -355,6 +501,11 @@ impl GeometricOdometry {
     /// the LK tracks alone failed (module docs, step 2).
     pub fn flow_track_frames(&self) -> usize {
         self.flow_track_frames
+    }
+
+    /// References so far whose step length the road measured ([`GeometricConfig::camera_height`]).
+    pub fn road_measurements(&self) -> usize {
+        self.road.measured
     }
 
     /// Number of live tracks.
@@ -937,6 +1088,26 @@ impl Odometry for GeometricOdometry {
             let refined = update.ref_from_cur.inverse();
             if refined.is_finite() && refined.translation.norm() > 1e-9 {
                 cur_from_ref = refined;
+            }
+        }
+        // The road's scale (not with ground-truth steps).
+        if let Some(height) = self.cfg.road_height()
+            && gt_step.is_none()
+            && let Some(reference) = self.reference.as_ref()
+        {
+            let factor = self.road.correction(
+                &reference.pyramid,
+                &pyramid,
+                &k,
+                &cur_from_ref,
+                height,
+                self.cfg.ground_gain,
+            );
+            if factor != 1.0 {
+                if let Some(w) = self.window.as_mut() {
+                    w.rescale(factor);
+                }
+                cur_from_ref.translation *= factor;
             }
         }
         let step = cur_from_ref.translation.norm();

@@ -278,9 +278,19 @@ impl LkPyramid {
     }
 
     /// Pyramid levels above the base.
-    #[cfg(test)]
     pub(crate) fn max_level(&self) -> usize {
         self.levels.len() - 1
+    }
+
+    /// Level `l` (0: the base image; clamped to the top level).
+    pub(crate) fn level(&self, l: usize) -> &Image<f32, 1> {
+        &self.levels[l.min(self.levels.len() - 1)]
+    }
+
+    /// The Scharr gradients `(x, y)` of level `l` (clamped to the top level).
+    pub(crate) fn grad_level(&self, l: usize) -> (&Image<f32, 1>, &Image<f32, 1>) {
+        let l = l.min(self.levels.len() - 1);
+        (&self.grad_x[l], &self.grad_y[l])
     }
 
     /// Width and height of the base image.

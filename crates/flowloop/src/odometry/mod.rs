@@ -16,6 +16,7 @@
 mod bundle;
 mod fast_cells;
 mod geometric;
+mod ground;
 #[cfg(feature = "learned")]
 mod learned;
 mod lk;

@@ -227,6 +227,18 @@ impl Window {
         dropped
     }
 
+    /// Scales the window's world (keyframe positions and landmarks) by `factor` about its
+    /// origin: every reprojection stays the same, and the next steps measured against the map
+    /// are `factor` times longer.
+    pub(crate) fn rescale(&mut self, factor: f64) {
+        for kf in &mut self.keyframes {
+            kf.cam_from_world.translation *= factor;
+        }
+        for x in self.landmarks.values_mut() {
+            *x *= factor;
+        }
+    }
+
     fn forget_unobserved(&mut self) {
         let kfs = &self.keyframes;
         self.landmarks
