@@ -542,3 +542,72 @@ fn sigterm_stops_the_run_and_finishes_the_files() {
         assert_ok(&info, "mcap-info");
     }
 }
+
+/// `flowloop run kitti` measures the scale from the road with KITTI's camera height unless
+/// told otherwise: over KITTI 00's first 30 frames (about 26 m) its path length is the true
+/// one within 15 % (measured: 0.95-1.0 of it), while `--camera-height 0` (the map's scale,
+/// whose unit is the first step) is not metric (measured: 1.41); a negative height is refused,
+/// naming the flag.
+#[test]
+fn run_kitti_is_metric_with_the_road_scale_by_default() {
+    let dir = tempfile::tempdir().unwrap();
+    let seq = common::shared_data("kitti/00-first100");
+    let seq = seq.to_str().unwrap();
+    let length = |poses: &[Se3]| -> f64 {
+        poses
+            .windows(2)
+            .map(|w| (w[1].translation - w[0].translation).norm())
+            .sum()
+    };
+    let truth = length(&read_kitti_poses(&Path::new(seq).join("poses.txt")).unwrap()[..30]);
+    let mut lengths = Vec::new();
+    for height in [None, Some("0")] {
+        let mut args = vec![
+            "run",
+            "kitti",
+            seq,
+            "--max-frames",
+            "30",
+            "--loop-closure",
+            "none",
+            "--out",
+            "out.txt",
+        ];
+        if let Some(h) = height {
+            args.extend(["--camera-height", h]);
+        }
+        let out = flowloop(dir.path(), &args);
+        assert!(out.status.success(), "{}", text(&out.stderr));
+        let poses = read_kitti_poses(&dir.path().join("out.txt")).unwrap();
+        assert_eq!(poses.len(), 30);
+        lengths.push(length(&poses) / truth);
+    }
+    eprintln!(
+        "path length / true length: road {:.3}, map {:.3}",
+        lengths[0], lengths[1]
+    );
+    assert!(
+        (lengths[0] - 1.0).abs() < 0.15,
+        "road scale: {}",
+        lengths[0]
+    );
+    assert!((lengths[1] - 1.0).abs() > 0.15, "map scale: {}", lengths[1]);
+    let out = flowloop(
+        dir.path(),
+        &[
+            "run",
+            "kitti",
+            seq,
+            "--camera-height",
+            "-1",
+            "--out",
+            "x.txt",
+        ],
+    );
+    assert!(!out.status.success());
+    assert!(
+        text(&out.stderr).contains("--camera-height"),
+        "{}",
+        text(&out.stderr)
+    );
+}

@@ -61,7 +61,7 @@ pub struct Args {
     /// its scale does not drift (`[geometric] camera_height`; 0 turns it off). Default for
     /// `kitti`: 1.65 m (KITTI's car), unless --config sets a height; for the other sources:
     /// none.
-    #[arg(long)]
+    #[arg(long, allow_negative_numbers = true)]
     camera_height: Option<f64>,
     /// Calibration file for `folder` (fx fy cx cy [k1 k2 p1 p2 [k3]]).
     #[arg(long)]
