@@ -126,6 +126,23 @@ fn config_reads_from_toml() {
     assert_eq!(slam.config().keyframes.min_parallax_px, 7.5);
     assert!(slam.config().ground_truth_scale);
     assert!(SlamBuilder::from_toml("odometry = \"magic\"").is_err());
+    // The road scale's camera height: metres >= 0; a bad one names the key and its line.
+    let road = SlamBuilder::from_toml("[geometric]\ncamera_height = 1.65\n").unwrap();
+    assert_eq!(
+        road.build().unwrap().config().geometric.camera_height,
+        Some(1.65)
+    );
+    for bad in ["-1.0", "nan", "inf"] {
+        let Err(e) = SlamBuilder::from_toml(&format!("[geometric]\ncamera_height = {bad}\n"))
+        else {
+            panic!("camera_height = {bad} was accepted");
+        };
+        let msg = e.to_string();
+        assert!(
+            msg.contains("camera_height") && msg.contains("line 2"),
+            "{msg}"
+        );
+    }
     for (name, kind) in [
         ("none", LoopClosureKind::None),
         ("raw", LoopClosureKind::Raw),

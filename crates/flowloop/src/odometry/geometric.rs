@@ -140,13 +140,24 @@ pub struct GeometricConfig {
     /// the first measurement sets the chain's unit to metres, and every later one moves the
     /// chain's scale towards it by [`GeometricConfig::ground_gain`], so the monocular scale
     /// does not drift. `flowloop run kitti` sets KITTI's 1.65 m unless the configuration sets
-    /// a height.
+    /// a height. A negative or non-finite height is a configuration error.
+    #[serde(deserialize_with = "height_in_metres")]
     pub camera_height: Option<f64>,
     /// Fraction of the log-scale error measured by the road that is corrected at each
     /// reference (0..=1; at most 10 % per reference). The road's measurement of one step
     /// scatters by about 7 % (KITTI 07 with ground-truth motion), the chain's scale drifts by
     /// about 1 % per reference without it.
     pub ground_gain: f64,
+}
+
+/// Reads [`GeometricConfig::camera_height`]: a finite height in metres, at least 0.
+fn height_in_metres<'de, D: serde::Deserializer<'de>>(d: D) -> Result<Option<f64>, D::Error> {
+    match Option::<f64>::deserialize(d)? {
+        Some(h) if !(h.is_finite() && h >= 0.0) => Err(serde::de::Error::custom(format!(
+            "a height in metres >= 0 is needed, not {h}"
+        ))),
+        h => Ok(h),
+    }
 }
 
 /// References in the window when [`GeometricConfig::window_keyframes`] is unset and there is
