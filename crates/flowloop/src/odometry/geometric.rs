@@ -56,7 +56,9 @@
 //!    [`GeometricConfig::max_features`].
 //!
 //! [`Odometry::stage_ms`] reports the time of each stage (images and pyramid, LK forward and
-//! backward, 5-point, scale, detection).
+//! backward, 5-point, scale, detection). At a new reference the road's measurement (scale)
+//! and the detection of new corners run side by side on the two cores; each stage counts its
+//! own job's time.
 
 use super::ground::{RoadAligner, RoadMiss, RoadParams};
 use super::lk::{LkError, LkParams, LkPyramid, track as lk_track};
@@ -572,37 +574,49 @@ impl GeometricOdometry {
 
     /// Detects corners in grid cells that hold no track, up to the feature budget.
     fn replenish(&mut self, img: &Image<u8, 1>) {
-        if self.tracks.len() >= self.cfg.max_features {
-            return;
-        }
-        let cell = self.cfg.cell_size.max(8);
-        let (nx, ny) = (img.width().div_ceil(cell), img.height().div_ceil(cell));
-        let mut occupied = vec![false; nx * ny];
-        for t in &self.tracks {
-            let (cx, cy) = (t.at_ref[0] as usize / cell, t.at_ref[1] as usize / cell);
-            if cx < nx && cy < ny {
-                occupied[cy * nx + cx] = true;
-            }
-        }
-        let cfg = CellDetectConfig {
-            cell_size: cell,
-            threshold_cascade: self.cfg.fast_thresholds.clone(),
-            target_per_cell: 2,
-            arc_length: 9,
-            border: 12,
-        };
-        let mut corners = super::fast_cells::fast_cells(img, &cfg, Some(&occupied));
-        corners.sort_by(|a, b| b.response.total_cmp(&a.response));
-        let room = self.cfg.max_features - self.tracks.len();
-        for c in corners.into_iter().take(room) {
+        let corners = new_corners(img, &self.tracks, &self.cfg);
+        self.add_tracks(corners);
+    }
+
+    /// New tracks at `corners` (fresh ids).
+    fn add_tracks(&mut self, corners: Vec<[f32; 2]>) {
+        for xy in corners {
             self.tracks.push(Track {
                 id: self.next_id,
-                at_ref: c.xy,
-                last: c.xy,
+                at_ref: xy,
+                last: xy,
             });
             self.next_id += 1;
         }
     }
+}
+
+/// FAST corners in the grid cells of `img` that hold none of `tracks`, strongest first, as
+/// many as the feature budget leaves room for.
+fn new_corners(img: &Image<u8, 1>, tracks: &[Track], cfg: &GeometricConfig) -> Vec<[f32; 2]> {
+    if tracks.len() >= cfg.max_features {
+        return Vec::new();
+    }
+    let cell = cfg.cell_size.max(8);
+    let (nx, ny) = (img.width().div_ceil(cell), img.height().div_ceil(cell));
+    let mut occupied = vec![false; nx * ny];
+    for t in tracks {
+        let (cx, cy) = (t.at_ref[0] as usize / cell, t.at_ref[1] as usize / cell);
+        if cx < nx && cy < ny {
+            occupied[cy * nx + cx] = true;
+        }
+    }
+    let detect = CellDetectConfig {
+        cell_size: cell,
+        threshold_cascade: cfg.fast_thresholds.clone(),
+        target_per_cell: 2,
+        arc_length: 9,
+        border: 12,
+    };
+    let mut corners = super::fast_cells::fast_cells(img, &detect, Some(&occupied));
+    corners.sort_by(|a, b| b.response.total_cmp(&a.response));
+    let room = cfg.max_features - tracks.len();
+    corners.into_iter().take(room).map(|c| c.xy).collect()
 }
 
 fn lk_params(cfg: &GeometricConfig) -> LkParams {
@@ -1101,25 +1115,52 @@ impl Odometry for GeometricOdometry {
                 cur_from_ref = refined;
             }
         }
-        // The road's scale (not with ground-truth steps).
-        if let Some(height) = self.cfg.road_height()
-            && gt_step.is_none()
-            && let Some(reference) = self.reference.as_ref()
-        {
-            let factor = self.road.correction(
-                &reference.pyramid,
-                &pyramid,
-                &k,
-                &cur_from_ref,
-                height,
-                self.cfg.ground_gain,
-            );
-            if factor != 1.0 {
-                if let Some(w) = self.window.as_mut() {
-                    w.rescale(factor);
-                }
-                cur_from_ref.translation *= factor;
+        // The frame becomes the reference; it keeps the inlier LK tracks only.
+        let tracks: Vec<Track> = followed[..lk_count]
+            .iter()
+            .zip(&two_view.inliers)
+            .filter(|(_, inl)| **inl)
+            .map(|((t, p), _)| Track {
+                id: t.id,
+                at_ref: *p,
+                last: *p,
+            })
+            .collect();
+        // The road's scale (not with ground-truth steps) and the new reference's corners,
+        // one on each core: they are independent. Each stage gets its own job's time.
+        lap(&mut self.stage_ms[Stage::Scale as usize], &mut t);
+        let road_height = self.cfg.road_height().filter(|_| gt_step.is_none());
+        let (road, reference, cfg) = (&mut self.road, self.reference.as_ref(), &self.cfg);
+        let ((factor, road_ms), (corners, detect_ms)) = rayon::join(
+            || {
+                let t = std::time::Instant::now();
+                let factor = match (road_height, reference) {
+                    (Some(height), Some(reference)) => road.correction(
+                        &reference.pyramid,
+                        &pyramid,
+                        &k,
+                        &cur_from_ref,
+                        height,
+                        cfg.ground_gain,
+                    ),
+                    _ => 1.0,
+                };
+                (factor, t.elapsed().as_secs_f64() * 1e3)
+            },
+            || {
+                let t = std::time::Instant::now();
+                let corners = new_corners(&u8img, &tracks, cfg);
+                (corners, t.elapsed().as_secs_f64() * 1e3)
+            },
+        );
+        self.stage_ms[Stage::Scale as usize] += road_ms;
+        self.stage_ms[Stage::Detect as usize] += detect_ms;
+        t = std::time::Instant::now();
+        if factor != 1.0 {
+            if let Some(w) = self.window.as_mut() {
+                w.rescale(factor);
             }
+            cur_from_ref.translation *= factor;
         }
         let step = cur_from_ref.translation.norm();
         self.unit_defined = true;
@@ -1134,26 +1175,15 @@ impl Odometry for GeometricOdometry {
             .filter(|(_, x)| x.z > 0.0)
             .map(|(i, x)| (followed[*i].0.id, cur_from_ref.transform_point(&(x * step))))
             .collect();
-
         lap(&mut self.stage_ms[Stage::Scale as usize], &mut t);
-        // The frame becomes the reference; keep inlier LK tracks only.
-        self.tracks = followed[..lk_count]
-            .iter()
-            .zip(&two_view.inliers)
-            .filter(|(_, inl)| **inl)
-            .map(|((t, p), _)| Track {
-                id: t.id,
-                at_ref: *p,
-                last: *p,
-            })
-            .collect();
+        self.tracks = tracks;
         let inliers = two_view.inlier_count();
         self.reference = Some(Reference {
             index: frame.index,
             pyramid,
             world_from_cam_gt: frame.world_from_cam,
         });
-        self.replenish(&u8img);
+        self.add_tracks(corners);
         self.tracks_at_reference = self.tracks.len();
         self.seed_flow_tracks(&k);
         lap(&mut self.stage_ms[Stage::Detect as usize], &mut t);
