@@ -146,9 +146,10 @@ pub struct GeometricConfig {
     #[serde(deserialize_with = "height_in_metres")]
     pub camera_height: Option<f64>,
     /// Fraction of the log-scale error measured by the road that is corrected at each
-    /// reference (0..=1; at most 10 % per reference). The road's measurement of one step
-    /// scatters by about 7 % (KITTI 07 with ground-truth motion), the chain's scale drifts by
-    /// about 1 % per reference without it.
+    /// reference (0..=1; at most 10 % per reference; default 0.45). The road's measurement of
+    /// one step scatters by about 7 % (KITTI 07 with ground-truth motion). Over RANSAC seeds
+    /// 0-7, median KITTI 07 t_rel / KITTI 00 ATE: 0.3 gave 2.50 % / 0.175 m, 0.45 2.33 % /
+    /// 0.180 m, 0.6 2.30 % / 0.187 m.
     pub ground_gain: f64,
 }
 
