@@ -611,3 +611,23 @@ fn run_kitti_is_metric_with_the_road_scale_by_default() {
         text(&out.stderr)
     );
 }
+
+/// A command whose standard output is a closed pipe (`flowloop eval ... | head -0`) ends
+/// without a panic (before: "failed printing to stdout: Broken pipe" and a backtrace).
+#[cfg(unix)]
+#[test]
+fn a_closed_output_pipe_is_not_a_panic() {
+    let poses = common::shared_data("kitti/00-first100/poses.txt");
+    let poses = poses.to_str().unwrap();
+    let mut child = Command::new(env!("CARGO_BIN_EXE_flowloop"))
+        .args(["eval", "--gt", poses, "--est", poses, "--json"])
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    // Close the reading end before the command prints.
+    drop(child.stdout.take());
+    let out = child.wait_with_output().unwrap();
+    let err = text(&out.stderr);
+    assert!(!err.contains("panicked"), "{err}");
+}

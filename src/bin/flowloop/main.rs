@@ -56,7 +56,23 @@ enum Command {
     Continual(continual::Args),
 }
 
+/// Restores SIGPIPE's default action, which the Rust runtime sets to "ignore": then a
+/// command whose output goes to a closed pipe (`flowloop eval ... | head -1`) ends quietly, as
+/// other Unix tools do, instead of panicking in `println!` on the broken pipe. Files written
+/// so far are kept (trajectories are written as a run goes).
+#[cfg(unix)]
+#[allow(unsafe_code)]
+fn default_sigpipe() {
+    // SAFETY: `signal` with `SIG_DFL` is async-signal-safe and sets a valid disposition; it
+    // runs first in `main`, before any thread exists that could race on the disposition.
+    unsafe {
+        libc::signal(libc::SIGPIPE, libc::SIG_DFL);
+    }
+}
+
 fn main() {
+    #[cfg(unix)]
+    default_sigpipe();
     let cli = Cli::parse();
     if matches!(cli.command, Command::Run(_)) {
         one_frame_per_thread();
