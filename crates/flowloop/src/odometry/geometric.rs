@@ -443,7 +443,7 @@ impl RoadScale {
                 .and_then(|rho| road.best_rho(rho, ROAD_SEARCH_FACTOR))
         };
         let rho = match fit {
-            Ok((rho, _)) => rho,
+            Ok(rho) => rho,
             Err(RoadMiss::Edge) if self.anchored => {
                 // The chain's scale is more than the wide search's factor off: after a few
                 // such references in a row, the unit is measured afresh.

@@ -135,45 +135,28 @@ impl<'a> RoadAligner<'a> {
         })
     }
 
-    /// The best `rho` within a `factor` of `prediction`, with its photometric cost. Only the
-    /// pixels in view at both ends of the search are compared, so the cost of every `rho` is over the same
-    /// pixels. A grid in `log rho` ([`GRID_STEP`] apart), then a golden-section search in
-    /// the best cell.
+    /// The best `rho` within a `factor` of `prediction`: a grid in `log rho` ([`GRID_STEP`]
+    /// apart) over the pixels in view at both ends of the search (so every `rho` is costed
+    /// over the same pixels), then a golden-section search in the best cell.
     ///
     /// # Errors
     /// [`RoadMiss::Edge`] when the best `rho` lies on the search's edge,
     /// [`RoadMiss::Unmeasurable`] when fewer than [`RoadParams::min_pixels`] pixels stay in
     /// view or the nearest road pixel moves less than [`RoadParams::min_motion_px`].
-    pub(crate) fn best_rho(&self, prediction: f64, factor: f64) -> Result<(f64, f64), RoadMiss> {
-        let (lo, hi) = (prediction / factor, prediction * factor);
-        if !(lo > 0.0 && hi > lo && hi.is_finite()) {
-            return Err(RoadMiss::Unmeasurable);
-        }
-        let keep: Vec<usize> = (0..self.a.len())
-            .filter(|&i| self.warp(i, lo).is_some() && self.warp(i, hi).is_some())
-            .collect();
-        if keep.len() < self.params.min_pixels {
-            return Err(RoadMiss::Unmeasurable);
-        }
-        let mut pairs = Vec::with_capacity(keep.len());
-        let mut cost = |rho: f64| self.cost(&keep, rho, &mut pairs);
-        let (llo, lhi) = (lo.ln(), hi.ln());
-        let steps = (((lhi - llo) / GRID_STEP).ceil() as usize).clamp(6, 300);
-        let at = |i: usize| llo + (lhi - llo) * i as f64 / steps as f64;
-        let costs: Vec<f64> = (0..=steps).map(|i| cost(at(i).exp())).collect();
-        let best = (0..=steps)
-            .min_by(|&a, &b| costs[a].total_cmp(&costs[b]))
-            .ok_or(RoadMiss::Unmeasurable)?;
-        if !costs[best].is_finite() {
-            return Err(RoadMiss::Unmeasurable);
-        }
-        if best == 0 || best == steps {
-            return Err(RoadMiss::Edge);
-        }
-        let rho = golden(at(best - 1), at(best + 1), GOLDEN_STEPS, |l| cost(l.exp())).exp();
+    pub(crate) fn best_rho(&self, prediction: f64, factor: f64) -> Result<f64, RoadMiss> {
+        let grid = self.grid(prediction / factor, prediction * factor)?;
+        let mut pairs = Vec::with_capacity(grid.keep.len());
+        let rho = golden(
+            grid.at(grid.best - 1),
+            grid.at(grid.best + 1),
+            GOLDEN_STEPS,
+            |l| self.cost(&grid.keep, l.exp(), &mut pairs),
+        )
+        .exp();
         // The nearest road pixel must move enough for `rho` to be measured: its image
         // moves by about `rho |b| f / z(a)`.
-        let motion_px = keep
+        let motion_px = grid
+            .keep
             .iter()
             .map(|&i| rho * self.b[i].norm() / self.a[i].z.max(1e-9))
             .fold(0.0, f64::max)
@@ -181,7 +164,7 @@ impl<'a> RoadAligner<'a> {
         if motion_px < self.params.min_motion_px {
             return Err(RoadMiss::Unmeasurable);
         }
-        Ok((rho, cost(rho)))
+        Ok(rho)
     }
 
     /// The best `rho` in a wide range `[lo, hi]`, where the near road leaves the view for the
@@ -198,40 +181,61 @@ impl<'a> RoadAligner<'a> {
         let mut start = lo;
         while start < hi {
             let end = (start * SCAN_FACTOR).min(hi);
-            if let Some((rho, dip)) = self.dip(start, end)
-                && best.is_none_or(|(_, d)| dip < d)
-            {
-                best = Some((rho, dip));
+            if let Ok(grid) = self.grid(start, end) {
+                let mut sorted = grid.costs.clone();
+                sorted.sort_by(f64::total_cmp);
+                let median = sorted[sorted.len() / 2];
+                let dip = grid.costs[grid.best] / median;
+                if median > 0.0 && best.is_none_or(|(_, d)| dip < d) {
+                    best = Some((grid.at(grid.best).exp(), dip));
+                }
             }
             start *= SCAN_FACTOR.sqrt();
         }
         best.map(|(rho, _)| rho).ok_or(RoadMiss::Unmeasurable)
     }
 
-    /// The grid minimum of the cost on `[lo, hi]` (interior only) and its ratio to the
-    /// grid's median cost.
-    fn dip(&self, lo: f64, hi: f64) -> Option<(f64, f64)> {
+    /// The cost on a grid in `log rho` over `[lo, hi]`, over the pixels in view at both
+    /// ends.
+    ///
+    /// # Errors
+    /// [`RoadMiss::Unmeasurable`] for an empty range, fewer than [`RoadParams::min_pixels`]
+    /// pixels or no finite cost; [`RoadMiss::Edge`] when the minimum is at an end.
+    fn grid(&self, lo: f64, hi: f64) -> Result<Grid, RoadMiss> {
+        if !(lo > 0.0 && hi > lo && hi.is_finite()) {
+            return Err(RoadMiss::Unmeasurable);
+        }
         let keep: Vec<usize> = (0..self.a.len())
             .filter(|&i| self.warp(i, lo).is_some() && self.warp(i, hi).is_some())
             .collect();
         if keep.len() < self.params.min_pixels {
-            return None;
+            return Err(RoadMiss::Unmeasurable);
         }
-        let mut pairs = Vec::with_capacity(keep.len());
         let (llo, lhi) = (lo.ln(), hi.ln());
         let steps = (((lhi - llo) / GRID_STEP).ceil() as usize).clamp(6, 300);
-        let at = |i: usize| (llo + (lhi - llo) * i as f64 / steps as f64).exp();
-        let costs: Vec<f64> = (0..=steps)
-            .map(|i| self.cost(&keep, at(i), &mut pairs))
-            .collect();
-        let best = (0..=steps).min_by(|&a, &b| costs[a].total_cmp(&costs[b]))?;
-        if best == 0 || best == steps || !costs[best].is_finite() {
-            return None;
+        let mut grid = Grid {
+            keep,
+            llo,
+            lhi,
+            steps,
+            costs: Vec::with_capacity(steps + 1),
+            best: 0,
+        };
+        let mut pairs = Vec::with_capacity(grid.keep.len());
+        for i in 0..=steps {
+            let c = self.cost(&grid.keep, grid.at(i).exp(), &mut pairs);
+            grid.costs.push(c);
         }
-        let mut sorted = costs.clone();
-        sorted.sort_by(f64::total_cmp);
-        let median = sorted[sorted.len() / 2];
-        (median > 0.0).then(|| (at(best), costs[best] / median))
+        grid.best = (0..=steps)
+            .min_by(|&a, &b| grid.costs[a].total_cmp(&grid.costs[b]))
+            .ok_or(RoadMiss::Unmeasurable)?;
+        if !grid.costs[grid.best].is_finite() {
+            return Err(RoadMiss::Unmeasurable);
+        }
+        if grid.best == 0 || grid.best == steps {
+            return Err(RoadMiss::Edge);
+        }
+        Ok(grid)
     }
 
     /// Where road pixel `i` lands at `rho`, in the level's pixels, if inside the image with
@@ -325,6 +329,28 @@ impl LevelCamera {
             .k
             .normalized((c as f64 + 0.5) * s - 0.5, (r as f64 + 0.5) * s - 0.5);
         Vec3::new(x, y, 1.0)
+    }
+}
+
+/// The photometric cost of a `rho` range on a grid ([`RoadAligner::grid`]).
+struct Grid {
+    /// The road pixels in view over the whole range.
+    keep: Vec<usize>,
+    /// `log rho` of the range's ends.
+    llo: f64,
+    lhi: f64,
+    /// Grid intervals.
+    steps: usize,
+    /// The cost at each of the `steps + 1` grid points.
+    costs: Vec<f64>,
+    /// The grid point of the least cost.
+    best: usize,
+}
+
+impl Grid {
+    /// `log rho` of grid point `i`.
+    fn at(&self, i: usize) -> f64 {
+        self.llo + (self.lhi - self.llo) * i as f64 / self.steps as f64
     }
 }
 
@@ -506,7 +532,7 @@ mod tests {
                 .unwrap_or_else(|| panic!("no road pixels, seed {seed}"));
             let truth = cam_from_first.translation.norm() / height;
             // Around a prediction 20 % off.
-            let (rho, _) = aligner
+            let rho = aligner
                 .best_rho(truth * 1.2, 1.4)
                 .unwrap_or_else(|e| panic!("seed {seed}: {e:?}"));
             assert!(
@@ -537,11 +563,8 @@ mod tests {
             .unwrap_or_else(|| panic!("no road pixels"));
         let truth = cam_from_first.translation.norm() / 1.65;
         // The truth is 2x the prediction: beyond a factor 1.4, inside 2.5.
-        assert_eq!(
-            aligner.best_rho(truth / 2.0, 1.4).map(|r| r.0),
-            Err(RoadMiss::Edge)
-        );
-        let (rho, _) = aligner
+        assert_eq!(aligner.best_rho(truth / 2.0, 1.4), Err(RoadMiss::Edge));
+        let rho = aligner
             .best_rho(truth / 2.0, 2.5)
             .unwrap_or_else(|e| panic!("{e:?}"));
         assert!((rho / truth - 1.0).abs() < 0.01, "{rho} vs {truth}");
