@@ -271,8 +271,16 @@ const T_REL_07_ROAD: f64 = 2.45;
 const R_REL_07_ROAD: f64 = 1.5;
 const ATE_07_ROAD: f64 = 1.8;
 /// KITTI 00 frames 0-99 with the road scale, median Sim(3) ATE over RANSAC seeds 0-2
-/// (measured: 0.179 / 0.231 / 0.182 m, alignment scales 1.015-1.024) plus about 15 %.
+/// (measured: 0.183 / 0.226 / 0.180 m, alignment scales 1.01-1.03) plus about 15 %.
 const ATE_00_ROAD: f64 = 0.21;
+/// The same runs over frames 14-99 alone, where the ground truth agrees with the stereo
+/// pair's step lengths (measured: 0.083 / 0.149 / 0.092 m) plus about 15 %.
+const ATE_00_ROAD_FROM_14: f64 = 0.105;
+/// KITTI 00's path length over frames 0-10 as its stereo pair measures it, over the ground
+/// truth's (`python benches/kitti_stereo_steps.py ../shared/data/kitti/00-first100`: 0.867;
+/// the ground truth's first 14 frames move at a constant 0.86 m per frame while the car
+/// accelerates). The road scale must find the same (measured: 0.874 / 0.864 / 0.878).
+const STEREO_PATH_00_FIRST_10: f64 = 0.867;
 
 /// The median of each of the three numbers of `runs`.
 fn medians(runs: &[(f64, f64, f64)]) -> (f64, f64, f64) {
@@ -334,14 +342,38 @@ fn kitti_07_drift_without_the_road_stays_below_the_measured_bounds() {
 }
 
 /// KITTI 00 frames 0-99 as `flowloop run kitti` runs them (the road scale): the trajectory is
-/// in metres (the Sim(3) alignment's scale near 1) and its Sim(3) ATE stays below the
-/// measured bound, median over RANSAC seeds 0-2 (see the assertions' comments; without the
-/// road, the window's map scale gave a median of 0.286 m over seeds 0-19).
+/// in metres (the Sim(3) alignment's scale near 1), its first 10 frames are as long as the
+/// stereo pair measures them (not as the ground truth has them), and its Sim(3) ATE over
+/// frames 0-99 and 14-99 stays below the measured bounds, median over RANSAC seeds 0-2 (see
+/// the constants; without the road, the window's map scale gave a median of 0.286 m over
+/// frames 0-99 and seeds 0-19).
 #[test]
 fn kitti_00_road_scale_is_metric_and_beats_the_map_scale() {
     use flowloop::eval::{Alignment, EvalConfig, MetricResult, evaluate_trajectories};
     use flowloop::geometry::Trajectory;
-    let runs: Vec<(f64, f64)> = (0..3)
+    let path = |poses: &[Se3]| -> f64 {
+        poses
+            .windows(2)
+            .map(|w| (w[1].translation - w[0].translation).norm())
+            .sum()
+    };
+    let ate = |gt: &[Se3], est: &[Se3]| -> (f64, f64) {
+        let cfg = EvalConfig {
+            alignment: Alignment::Sim3,
+            ..EvalConfig::default()
+        };
+        let e = evaluate_trajectories(
+            &Trajectory::from_poses(gt.to_vec()),
+            &Trajectory::from_poses(est.to_vec()),
+            &cfg,
+        )
+        .unwrap();
+        let MetricResult::Errors(a) = e.result else {
+            panic!("not an error series")
+        };
+        (a.stats.rmse, e.alignment.scale)
+    };
+    let runs: Vec<(f64, f64, f64, f64)> = (0..3)
         .map(|seed| {
             let (est, gt, counts) = run_counted(100, kitti_config(seed));
             // The road measured most steps between references (the run's 30-odd).
@@ -353,28 +385,33 @@ fn kitti_00_road_scale_is_metric_and_beats_the_map_scale() {
                 4 * road >= 3 * references,
                 "road measured {road} of {references} references"
             );
-            let cfg = EvalConfig {
-                alignment: Alignment::Sim3,
-                ..EvalConfig::default()
-            };
-            let e = evaluate_trajectories(
-                &Trajectory::from_poses(gt),
-                &Trajectory::from_poses(est),
-                &cfg,
-            )
-            .unwrap();
-            let MetricResult::Errors(a) = e.result else {
-                panic!("not an error series")
-            };
-            (a.stats.rmse, e.alignment.scale)
+            let (all, scale) = ate(&gt, &est);
+            let (from_14, _) = ate(&gt[14..], &est[14..]);
+            let first_10 = path(&est[..=10]) / path(&gt[..=10]);
+            (all, from_14, scale, first_10)
         })
         .collect();
-    eprintln!("KITTI 00 with the road scale, seeds 0-2 (ATE m, alignment scale): {runs:.3?}");
-    let mut ate: Vec<f64> = runs.iter().map(|r| r.0).collect();
-    ate.sort_by(f64::total_cmp);
-    assert!(ate[1] < ATE_00_ROAD, "median ATE {} m", ate[1]);
-    for (_, scale) in &runs {
+    eprintln!(
+        "KITTI 00 with the road scale, seeds 0-2 (ATE m over frames 0-99 and 14-99, \
+         alignment scale, path length over frames 0-10 / ground truth's): {runs:.3?}"
+    );
+    let median = |f: fn(&(f64, f64, f64, f64)) -> f64| {
+        let mut v: Vec<f64> = runs.iter().map(f).collect();
+        v.sort_by(f64::total_cmp);
+        v[1]
+    };
+    let (all, from_14) = (median(|r| r.0), median(|r| r.1));
+    assert!(all < ATE_00_ROAD, "median ATE {all} m over frames 0-99");
+    assert!(
+        from_14 < ATE_00_ROAD_FROM_14,
+        "median ATE {from_14} m over frames 14-99"
+    );
+    for (_, _, scale, first_10) in &runs {
         assert!((scale - 1.0).abs() < 0.1, "alignment scale {scale}");
+        assert!(
+            (first_10 / STEREO_PATH_00_FIRST_10 - 1.0).abs() < 0.05,
+            "path over frames 0-10 {first_10} of the ground truth's, stereo {STEREO_PATH_00_FIRST_10}"
+        );
     }
 }
 

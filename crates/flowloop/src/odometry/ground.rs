@@ -35,7 +35,10 @@ pub(crate) struct RoadParams {
     pub half_width: f64,
     /// Huber width of the photometric error, intensity (0..1).
     pub huber: f32,
-    /// The finest pyramid level whose width is at most this is used.
+    /// The finest pyramid level whose width is at most this is used (1300: KITTI's 1241
+    /// columns at full resolution; 700, KITTI's half resolution, gave a Sim(3) ATE over
+    /// KITTI 00 frames 14-99 of 0.120 m in the median of RANSAC seeds 0-19, full resolution
+    /// 0.106 m, at the same frame rate, since at most [`Self::max_pixels`] are compared).
     pub max_width: usize,
     /// Fewest road pixels (those with an intensity gradient) for a fit.
     pub min_pixels: usize,
@@ -52,7 +55,7 @@ impl Default for RoadParams {
             min_ray_y: 0.08,
             half_width: 1.0,
             huber: 0.04,
-            max_width: 700,
+            max_width: 1300,
             min_pixels: 400,
             max_pixels: 4000,
             min_motion_px: 2.0,
