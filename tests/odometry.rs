@@ -525,10 +525,15 @@ fn a_true_flow_prior_carries_the_tracks_through_large_displacements() {
 }
 
 /// Across each stop of the `stopgo` route: the estimated scale (estimated over true path
-/// length) of the 10 frames after the car pulls away over that of the 10 frames before it
-/// brakes; and how far the estimated camera moves while it stands (frames `71 k + 48 ..= 71 k +
+/// length) of the 10 frames before the car brakes and of the 10 frames after it pulls away;
+/// and how far the estimated camera moves while it stands (frames `71 k + 48 ..= 71 k +
 /// 62`, the same image 15 times), as a fraction of the 10 frames before the stop.
-fn stop_and_go_scales(width: u32, height: u32, seed: u64, cfg: GeometricConfig) -> Vec<(f64, f64)> {
+fn stop_and_go_scales(
+    width: u32,
+    height: u32,
+    seed: u64,
+    cfg: GeometricConfig,
+) -> Vec<(f64, f64, f64)> {
     use flowloop_synth::{STOP_AND_GO_PERIOD, SynthConfig, SynthSequence, TrajectoryKind};
     let stops = 2;
     let seq = SynthSequence::new(&SynthConfig {
@@ -553,7 +558,7 @@ fn stop_and_go_scales(width: u32, height: u32, seed: u64, cfg: GeometricConfig) 
             let c = k * STOP_AND_GO_PERIOD;
             let (before, after) = (c + 30, c + STOP_AND_GO_PERIOD);
             let stand = (est[c + 62].translation - est[c + 48].translation).norm();
-            (scale(after) / scale(before), stand / length(&est, before))
+            (scale(before), scale(after), stand / length(&est, before))
         })
         .collect()
 }
@@ -572,8 +577,9 @@ fn stop_and_go_scales(width: u32, height: u32, seed: u64, cfg: GeometricConfig) 
 fn a_standing_car_holds_its_pose_and_the_scale_survives_the_stops() {
     for (w, h, seed) in [(320, 240, 0), (640, 480, 1)] {
         let stops = stop_and_go_scales(w, h, seed, GeometricConfig::default());
-        eprintln!("stopgo {w}x{h} seed {seed}: (scale after / before, standing drift) {stops:.3?}");
-        for (k, &(ratio, drift)) in stops.iter().enumerate() {
+        eprintln!("stopgo {w}x{h} seed {seed}: (scale before, after, standing drift) {stops:.3?}");
+        for (k, &(before, after, drift)) in stops.iter().enumerate() {
+            let ratio = after / before;
             assert!(
                 drift < 1e-3,
                 "{w}x{h} seed {seed}, stop {k}: the pose moved {drift} while standing"
@@ -595,7 +601,42 @@ fn a_standing_car_holds_its_pose_and_the_scale_survives_the_stops() {
     );
     eprintln!("without the standstill detection: {creeping:.3?}");
     assert!(
-        creeping.iter().any(|&(_, drift)| drift > 0.1),
+        creeping.iter().any(|&(_, _, drift)| drift > 0.1),
         "the test no longer sees a standing car creep without the detection: {creeping:?}"
     );
+}
+
+/// The `stopgo` route with the road scale (the synthetic camera is 1.5 m above the ground,
+/// `camera_height = 1.5`): while the car stands the pose holds, and around both stops the
+/// scale is metric, before the car brakes and after it pulls away. Measured (release build,
+/// scale before / after each stop): 640x480 seed 1: 1.029 / 0.977, 0.928 / 0.956; seed 2:
+/// 1.121 / 0.982, 0.977 / 1.016; standing drift 0. (At 320x240, seed 0, the chain loses
+/// its scale in the turn before the second stop with the road as without it, 0.75 / 0.37:
+/// the road there is too small a region to bring it back within the 10 frames.)
+#[test]
+fn a_standing_car_keeps_the_road_scale_metric() {
+    for seed in [1, 2] {
+        let stops = stop_and_go_scales(
+            640,
+            480,
+            seed,
+            GeometricConfig {
+                camera_height: Some(1.5),
+                ..GeometricConfig::default()
+            },
+        );
+        eprintln!("stopgo with the road, 640x480 seed {seed}: {stops:.3?}");
+        for (k, &(before, after, drift)) in stops.iter().enumerate() {
+            assert!(
+                drift < 1e-3,
+                "seed {seed}, stop {k}: moved {drift} standing"
+            );
+            for (when, scale) in [("before", before), ("after", after)] {
+                assert!(
+                    (0.85..1.2).contains(&scale),
+                    "seed {seed}, stop {k}: scale {scale} {when} the stop"
+                );
+            }
+        }
+    }
 }
