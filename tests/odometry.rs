@@ -271,7 +271,7 @@ const T_REL_07_ROAD: f64 = 2.45;
 const R_REL_07_ROAD: f64 = 1.5;
 const ATE_07_ROAD: f64 = 1.8;
 /// KITTI 00 frames 0-99 with the road scale, median Sim(3) ATE over RANSAC seeds 0-2
-/// (measured: 0.183 / 0.226 / 0.180 m, alignment scales 1.01-1.03) plus about 15 %.
+/// (measured: 0.183 / 0.226 / 0.180 m, alignment scales 1.006-1.014) plus about 15 %.
 const ATE_00_ROAD: f64 = 0.21;
 /// The same runs over frames 14-99 alone, where the ground truth agrees with the stereo
 /// pair's step lengths (measured: 0.083 / 0.149 / 0.092 m) plus about 15 %.
@@ -279,7 +279,7 @@ const ATE_00_ROAD_FROM_14: f64 = 0.105;
 /// KITTI 00's path length over frames 0-10 as its stereo pair measures it, over the ground
 /// truth's (`python benches/kitti_stereo_steps.py ../shared/data/kitti/00-first100`: 0.867;
 /// the ground truth's first 14 frames move at a constant 0.86 m per frame while the car
-/// accelerates). The road scale must find the same (measured: 0.874 / 0.864 / 0.878).
+/// accelerates). The road scale must find the same (measured: 0.881 / 0.871 / 0.884).
 const STEREO_PATH_00_FIRST_10: f64 = 0.867;
 
 /// The median of each of the three numbers of `runs`.
