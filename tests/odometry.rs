@@ -612,7 +612,7 @@ fn a_standing_car_holds_its_pose_and_the_scale_survives_the_stops() {
 /// scale before / after each stop): 640x480 seed 1: 1.029 / 0.977, 0.928 / 0.956; seed 2:
 /// 1.121 / 0.982, 0.977 / 1.016; standing drift 0. (At 320x240, seed 0, the chain loses
 /// its scale in the turn before the second stop with the road as without it, 0.75 / 0.37:
-/// the road there is too small a region to bring it back within the 10 frames.)
+/// the road measures the loss, but corrects at most 10 % per reference.)
 #[test]
 fn a_standing_car_keeps_the_road_scale_metric() {
     for seed in [1, 2] {
