@@ -265,6 +265,26 @@ fn drift_and_ate(fixture: &str, frames: usize, cfg: GeometricConfig) -> (f64, f6
     (d.t_rel_percent, d.r_rel_deg_per_100m, a.stats.rmse)
 }
 
+/// The Sim(3)-aligned ATE (RMSE, metres) of `est` against `gt`, and the alignment's scale.
+fn sim3_ate(gt: &[Se3], est: &[Se3]) -> (f64, f64) {
+    use flowloop::eval::{Alignment, EvalConfig, MetricResult, evaluate_trajectories};
+    use flowloop::geometry::Trajectory;
+    let cfg = EvalConfig {
+        alignment: Alignment::Sim3,
+        ..EvalConfig::default()
+    };
+    let e = evaluate_trajectories(
+        &Trajectory::from_poses(gt.to_vec()),
+        &Trajectory::from_poses(est.to_vec()),
+        &cfg,
+    )
+    .unwrap();
+    let MetricResult::Errors(a) = e.result else {
+        panic!("not an error series")
+    };
+    (a.stats.rmse, e.alignment.scale)
+}
+
 /// KITTI 07 with the road scale, medians over RANSAC seeds 0-19 (measured: t_rel 2.11 %,
 /// r_rel 1.28 deg/100 m, Sim(3) ATE 1.57 m) plus about 15 %.
 const T_REL_07_ROAD: f64 = 2.45;
@@ -282,14 +302,16 @@ const ATE_00_ROAD_FROM_14: f64 = 0.105;
 /// accelerates). The road scale must find the same (measured: 0.881 / 0.871 / 0.884).
 const STEREO_PATH_00_FIRST_10: f64 = 0.867;
 
+/// The median of `v` (the upper one of an even count).
+fn median(mut v: Vec<f64>) -> f64 {
+    v.sort_by(f64::total_cmp);
+    v[v.len() / 2]
+}
+
 /// The median of each of the three numbers of `runs`.
 fn medians(runs: &[(f64, f64, f64)]) -> (f64, f64, f64) {
-    let median = |f: fn(&(f64, f64, f64)) -> f64| {
-        let mut v: Vec<f64> = runs.iter().map(f).collect();
-        v.sort_by(f64::total_cmp);
-        v[v.len() / 2]
-    };
-    (median(|r| r.0), median(|r| r.1), median(|r| r.2))
+    let of = |f: fn(&(f64, f64, f64)) -> f64| median(runs.iter().map(f).collect());
+    (of(|r| r.0), of(|r| r.1), of(|r| r.2))
 }
 
 /// KITTI 07 frames 0-499 (329 m of real driving, lossy video), no ground-truth scale, as
@@ -349,29 +371,11 @@ fn kitti_07_drift_without_the_road_stays_below_the_measured_bounds() {
 /// frames 0-99 and seeds 0-19).
 #[test]
 fn kitti_00_road_scale_is_metric_and_beats_the_map_scale() {
-    use flowloop::eval::{Alignment, EvalConfig, MetricResult, evaluate_trajectories};
-    use flowloop::geometry::Trajectory;
     let path = |poses: &[Se3]| -> f64 {
         poses
             .windows(2)
             .map(|w| (w[1].translation - w[0].translation).norm())
             .sum()
-    };
-    let ate = |gt: &[Se3], est: &[Se3]| -> (f64, f64) {
-        let cfg = EvalConfig {
-            alignment: Alignment::Sim3,
-            ..EvalConfig::default()
-        };
-        let e = evaluate_trajectories(
-            &Trajectory::from_poses(gt.to_vec()),
-            &Trajectory::from_poses(est.to_vec()),
-            &cfg,
-        )
-        .unwrap();
-        let MetricResult::Errors(a) = e.result else {
-            panic!("not an error series")
-        };
-        (a.stats.rmse, e.alignment.scale)
     };
     let runs: Vec<(f64, f64, f64, f64)> = (0..3)
         .map(|seed| {
@@ -385,8 +389,8 @@ fn kitti_00_road_scale_is_metric_and_beats_the_map_scale() {
                 4 * road >= 3 * references,
                 "road measured {road} of {references} references"
             );
-            let (all, scale) = ate(&gt, &est);
-            let (from_14, _) = ate(&gt[14..], &est[14..]);
+            let (all, scale) = sim3_ate(&gt, &est);
+            let (from_14, _) = sim3_ate(&gt[14..], &est[14..]);
             let first_10 = path(&est[..=10]) / path(&gt[..=10]);
             (all, from_14, scale, first_10)
         })
@@ -395,12 +399,8 @@ fn kitti_00_road_scale_is_metric_and_beats_the_map_scale() {
         "KITTI 00 with the road scale, seeds 0-2 (ATE m over frames 0-99 and 14-99, \
          alignment scale, path length over frames 0-10 / ground truth's): {runs:.3?}"
     );
-    let median = |f: fn(&(f64, f64, f64, f64)) -> f64| {
-        let mut v: Vec<f64> = runs.iter().map(f).collect();
-        v.sort_by(f64::total_cmp);
-        v[1]
-    };
-    let (all, from_14) = (median(|r| r.0), median(|r| r.1));
+    let all = median(runs.iter().map(|r| r.0).collect());
+    let from_14 = median(runs.iter().map(|r| r.1).collect());
     assert!(all < ATE_00_ROAD, "median ATE {all} m over frames 0-99");
     assert!(
         from_14 < ATE_00_ROAD_FROM_14,
@@ -444,8 +444,6 @@ impl flowloop::odometry::FlowPrior for TrueFlowPrior {
 /// synthetic `fast` route (paper A's large-displacement case) at 320x240, with the
 /// ground-truth step lengths, with and without the oracle flow prior.
 fn fast_route_ate(cfg: &GeometricConfig, prior: bool) -> (f64, usize) {
-    use flowloop::eval::{Alignment, EvalConfig, MetricResult, evaluate_trajectories};
-    use flowloop::geometry::Trajectory;
     use flowloop_synth::{SynthConfig, SynthSequence, TrajectoryKind};
     let seq = SynthSequence::new(&SynthConfig {
         trajectory: TrajectoryKind::Fast,
@@ -466,15 +464,7 @@ fn fast_route_ate(cfg: &GeometricConfig, prior: bool) -> (f64, usize) {
         }));
     }
     let (gt, est) = chain(&mut odo, seq);
-    let cfg = EvalConfig {
-        alignment: Alignment::Sim3,
-        ..EvalConfig::default()
-    };
-    let (r, e) = (Trajectory::from_poses(gt), Trajectory::from_poses(est));
-    let MetricResult::Errors(a) = evaluate_trajectories(&r, &e, &cfg).unwrap().result else {
-        panic!("not an error series")
-    };
-    (a.stats.rmse, odo.flow_track_frames())
+    (sim3_ate(&gt, &est).0, odo.flow_track_frames())
 }
 
 /// With the defaults the oracle prior halves the ATE; measured (release build): 24.08 m

@@ -309,7 +309,7 @@ pub fn run(a: Args) -> Result<()> {
     }
     config.ground_truth_scale |= a.gt_scale;
     if let Some(h) = a.camera_height {
-        if !(h.is_finite() && h >= 0.0) {
+        if !flowloop::odometry::GeometricConfig::is_camera_height(h) {
             anyhow::bail!("--camera-height {h}: a height in metres >= 0 is needed");
         }
         config.geometric.camera_height = Some(h);

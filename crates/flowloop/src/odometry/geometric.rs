@@ -156,7 +156,7 @@ pub struct GeometricConfig {
 /// Reads [`GeometricConfig::camera_height`]: a finite height in metres, at least 0.
 fn height_in_metres<'de, D: serde::Deserializer<'de>>(d: D) -> Result<Option<f64>, D::Error> {
     match Option::<f64>::deserialize(d)? {
-        Some(h) if !(h.is_finite() && h >= 0.0) => Err(serde::de::Error::custom(format!(
+        Some(h) if !GeometricConfig::is_camera_height(h) => Err(serde::de::Error::custom(format!(
             "a height in metres >= 0 is needed, not {h}"
         ))),
         h => Ok(h),
@@ -168,6 +168,11 @@ fn height_in_metres<'de, D: serde::Deserializer<'de>>(d: D) -> Result<Option<f64
 const DEFAULT_WINDOW_KEYFRAMES: usize = 8;
 
 impl GeometricConfig {
+    /// Whether `h` is a [`GeometricConfig::camera_height`]: finite, in metres, at least 0.
+    pub fn is_camera_height(h: f64) -> bool {
+        h.is_finite() && h >= 0.0
+    }
+
     /// The camera's height above the road when the road scale is on
     /// ([`GeometricConfig::camera_height`] set and positive).
     pub fn road_height(&self) -> Option<f64> {
