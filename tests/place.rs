@@ -9,9 +9,10 @@ use flowloop::geometry::{PinholeIntrinsics, Quat, Se3, Sim3, Vec3};
 use flowloop::input::{FrameImage, FrameIndex};
 use flowloop::pipeline::KeyframeId;
 use flowloop::place_recognition::{
-    CompressedIndex, Describer, DescriptorDatabase, EntryMeta, IndexParams, KeyframeFeatures,
-    Match, PlaceError, QueryOptions, RawDescriptor, Rejection, SpatialGate, TemporalWindow,
-    VerifyParams, dot, evaluate_recall, l2_normalize, load_images, verify_pair,
+    CompressedIndex, DUPLICATE_GRAY_LEVELS, Describer, DescriptorDatabase, EntryMeta, IndexParams,
+    KeyframeFeatures, Match, PlaceError, QueryOptions, RawDescriptor, Rejection, SpatialGate,
+    TemporalWindow, VerifyParams, distinguishable_queries, dot, evaluate_recall, l2_normalize,
+    load_images, verify_pair,
 };
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -419,6 +420,73 @@ fn nordland_raw_baseline_matches_reference() {
 }
 
 const NORDLAND_RAW: [f64; 3] = [0.308, 0.488, 0.568];
+
+/// Nordland's held-out files 0..249 hold 94 queries whose summer image has a near-duplicate more
+/// than one file away (mean absolute gray difference < 2 of 255): black frames 0-16, a station
+/// stop 128-178, a tunnel 187-201, a stop 220-234. The count and the raw baseline over the other
+/// 156 come from the same numpy computation as above (65 of 156 at rank 1: 0.417).
+#[test]
+fn nordland_held_out_queries_without_a_distinguishable_place_are_counted() {
+    let root = common::shared_data("vpr/nordland-64x32");
+    let mut db = load_images(&root.join("summer")).expect("summer");
+    let mut q = load_images(&root.join("winter")).expect("winter");
+    db.truncate(250);
+    q.truncate(250);
+    let keep = distinguishable_queries(&db, 1, DUPLICATE_GRAY_LEVELS);
+    let left_out: Vec<usize> = (0..250).filter(|&i| !keep[i]).collect();
+    assert_eq!(left_out.len(), 94, "{left_out:?}");
+    for i in [0, 16, 128, 150, 178, 190, 225] {
+        assert!(left_out.contains(&i), "query {i}: {left_out:?}");
+    }
+    for i in [17, 100, 127, 179, 210, 249] {
+        assert!(!left_out.contains(&i), "query {i}: {left_out:?}");
+    }
+    let r = evaluate_recall(&RawDescriptor::default(), &db, &q, 1).expect("eval");
+    assert_eq!(r.distinguishable_queries, 156);
+    let d = r.distinguishable_recall.expect("156 queries");
+    assert!((d[0] - 65.0 / 156.0).abs() < 1e-9, "{r:?}");
+    assert!((r.recall_at_1 - 0.276).abs() < 1e-9, "{r:?}");
+}
+
+/// A database that repeats one picture (a standing vehicle): its queries are not
+/// distinguishable, those of distinct pictures are, and the tolerance window itself is allowed
+/// to repeat.
+#[test]
+fn repeated_pictures_are_not_distinguishable() {
+    let picture = |k: u32| {
+        FrameImage::Gray(image::GrayImage::from_fn(64, 32, move |x, y| {
+            image::Luma([((x * (k + 3) + y * (2 * k + 1)) % 200) as u8 + 20])
+        }))
+    };
+    // 0-3 distinct, 4-8 the same picture (4 of them with 1 gray level of noise), 9 distinct.
+    let mut db: Vec<FrameImage> = (0..4).map(picture).collect();
+    for n in 0..5u8 {
+        let FrameImage::Gray(mut g) = picture(7) else {
+            unreachable!()
+        };
+        g.pixels_mut().for_each(|p| p.0[0] += n % 2);
+        db.push(FrameImage::Gray(g));
+    }
+    db.push(picture(11));
+    let keep = distinguishable_queries(&db, 1, DUPLICATE_GRAY_LEVELS);
+    assert_eq!(
+        keep,
+        [
+            true, true, true, true, false, false, false, false, false, true
+        ]
+    );
+    // Two equal neighbours are within the tolerance: still distinguishable.
+    let pair = vec![picture(1), picture(1), picture(2), picture(3)];
+    assert_eq!(
+        distinguishable_queries(&pair, 1, DUPLICATE_GRAY_LEVELS),
+        [true, true, true, true]
+    );
+    // Tolerance 0: the pair is ambiguous.
+    assert_eq!(
+        distinguishable_queries(&pair, 0, DUPLICATE_GRAY_LEVELS),
+        [false, false, true, true]
+    );
+}
 
 /// A random 3-D scene seen by two cameras; ORB-like features with unique random descriptors.
 struct TwoViews {
@@ -1134,7 +1202,8 @@ mod learned {
 
     /// The shipped student (fine-tuned on Nordland files 250..499) against the raw thumbnail on
     /// the held-out files 0..249, summer database, winter queries, tolerance 1. Measured: student
-    /// R@1 0.344 / R@5 0.572, raw 0.276 / 0.464 (README, `weights/vpr/provenance.json`).
+    /// R@1 0.344 / R@5 0.572, raw 0.276 / 0.464 (README, `weights/vpr/provenance.json`); over the
+    /// 156 distinguishable queries R@1 0.538, raw 0.417.
     #[test]
     fn shipped_student_beats_the_raw_baseline_on_held_out_nordland() {
         use flowloop::place_recognition::learned::default_weights_dir;
@@ -1151,6 +1220,9 @@ mod learned {
         let r = evaluate_recall(&RawDescriptor::default(), &db, &q, 1).expect("raw");
         assert!((r.recall_at_1 - 0.276).abs() < 0.0045, "{r:?}");
         assert!((s.recall_at_1 - 0.344).abs() < 0.0125, "{s:?}");
+        // Over the 156 distinguishable queries: 0.538 (raw 0.417).
+        let d = s.distinguishable_recall.expect("156 queries");
+        assert!((d[0] - 0.538).abs() < 0.02, "{s:?}");
         assert!(s.recall_at_1 > r.recall_at_1 + 0.04, "{s:?} vs {r:?}");
         assert!(s.recall_at_5 > r.recall_at_5 + 0.06, "{s:?} vs {r:?}");
     }

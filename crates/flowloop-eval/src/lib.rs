@@ -41,7 +41,9 @@ pub use self::metrics::{
     DeltaUnit, ErrorSeries, KITTI_LENGTHS, KITTI_STEP, KittiDrift, LengthDrift, RpeOptions,
     RpeRelation, Segment, Stats, ape_translation, kitti_drift, rpe, rpe_pairs, segment_errors,
 };
-pub use self::place::{MatchOracle, PrCurve, PrPoint, ToleranceWindow, pr_curve, recall_at_n};
+pub use self::place::{
+    MatchOracle, PrCurve, PrPoint, Subset, ToleranceWindow, pr_curve, recall_at_n,
+};
 pub use self::tartan::{TARTAN_LENGTHS, TartanOptions, TartanScore, tartanair};
 pub use flowloop_geometry::{Umeyama, UmeyamaError, umeyama};
 pub use flowloop_io::formats::PoseFormat;

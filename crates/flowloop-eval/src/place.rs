@@ -48,6 +48,27 @@ impl MatchOracle for ToleranceWindow {
     }
 }
 
+/// Another oracle with some queries left out: `has_match(q)` is false where `keep[q]` is false
+/// (or `q` is past its end), so [`recall_at_n`] does not count them. For queries whose true
+/// match cannot be told apart from a wrong one, e.g. the frames of a vehicle standing at a
+/// station, which are all the same picture.
+#[derive(Clone, Copy, Debug)]
+pub struct Subset<'a, O> {
+    /// The ground truth.
+    pub oracle: &'a O,
+    /// `keep[q]`: whether query `q` counts.
+    pub keep: &'a [bool],
+}
+
+impl<O: MatchOracle> MatchOracle for Subset<'_, O> {
+    fn is_match(&self, query: usize, db: usize) -> bool {
+        self.oracle.is_match(query, db)
+    }
+    fn has_match(&self, query: usize) -> bool {
+        self.keep.get(query).copied().unwrap_or(false) && self.oracle.has_match(query)
+    }
+}
+
 /// Recall@N for each `n` in `ns`: `ranked[q]` lists database indices for query `q`, best first.
 ///
 /// # Errors
@@ -198,6 +219,39 @@ mod tests {
         ];
         let r = recall_at_n(&ranked, &oracle, &[1, 2, 3, 10]).unwrap();
         assert_eq!(r, vec![0.25, 0.5, 0.75, 0.75]);
+    }
+
+    #[test]
+    fn a_subset_counts_only_the_kept_queries() {
+        let oracle = ToleranceWindow {
+            tolerance: 1,
+            database_len: 10,
+        };
+        let ranked = vec![vec![0, 5], vec![7, 2], vec![9, 8], vec![5, 4]];
+        // q2 (a miss) and q3 (a hit at rank 1) left out: q0 hits at rank 0, q1 at rank 1.
+        let keep = [true, true, false, false];
+        let subset = Subset {
+            oracle: &oracle,
+            keep: &keep,
+        };
+        assert_eq!(
+            recall_at_n(&ranked, &subset, &[1, 2]).unwrap(),
+            vec![0.5, 1.0]
+        );
+        // A mask shorter than the queries leaves the rest out; an empty one leaves nothing.
+        let subset = Subset {
+            oracle: &oracle,
+            keep: &[true],
+        };
+        assert_eq!(recall_at_n(&ranked, &subset, &[1]).unwrap(), vec![1.0]);
+        let subset = Subset {
+            oracle: &oracle,
+            keep: &[],
+        };
+        assert!(matches!(
+            recall_at_n(&ranked, &subset, &[1]),
+            Err(EvalError::Degenerate(_))
+        ));
     }
 
     #[test]

@@ -101,6 +101,12 @@ pub struct Args {
     /// Random translation of the hard real view, pixels (0: none).
     #[arg(long, default_value_t = 0)]
     real_shift: usize,
+    /// Random zoom of each real view, up to `1 + Z` (0: none; see `PlaceBank::max_zoom`).
+    #[arg(long, default_value_t = 0.0)]
+    real_zoom: f32,
+    /// Mirror real places left-right at random (both views), doubling the real bank.
+    #[arg(long)]
+    real_flip: bool,
     /// Start the student from these weights (fine-tuning), e.g. `weights/vpr/student.safetensors`.
     #[arg(long)]
     init_student: Option<PathBuf>,
@@ -154,6 +160,8 @@ fn real_pairs(args: &Args, h: usize, w: usize) -> Result<Option<RealPairs>> {
     let n = train_db.len();
     let mut bank = PlaceBank::from_aligned(&train_db, &train_q, h, w)?;
     bank.max_shift = args.real_shift;
+    bank.max_zoom = args.real_zoom;
+    bank.flip = args.real_flip;
     bank.exclusion = args.real_exclusion;
     Ok(Some(RealPairs {
         bank,
@@ -231,12 +239,15 @@ fn held_out_recall(
     let mut out = Vec::new();
     for m in &models {
         let r = evaluate_recall(m.as_ref(), db, q, 1)?;
+        let [d1, d5, _] = r.distinguishable_recall.unwrap_or([f64::NAN; 3]);
         eprintln!(
-            "held-out real pairs ({}): {} R@1 {:.3} R@5 {:.3}",
+            "held-out real pairs ({}): {} R@1 {:.3} R@5 {:.3}; the {} distinguishable: R@1 {d1:.3} \
+             R@5 {d5:.3}",
             db.len(),
             r.model,
             r.recall_at_1,
-            r.recall_at_5
+            r.recall_at_5,
+            r.distinguishable_queries
         );
         out.push(serde_json::to_value(&r)?);
     }
@@ -376,7 +387,7 @@ pub fn run(args: Args) -> Result<()> {
                     "database": args.real_database, "queries": args.real_queries,
                     "train_pairs": real.as_ref().map(|r| r.train), "train_range": args.real_train,
                     "share": args.real_share,
-                    "shift_px": args.real_shift, "exclusion": args.real_exclusion,
+                    "shift_px": args.real_shift, "zoom": args.real_zoom, "flip": args.real_flip, "exclusion": args.real_exclusion,
                 },
                 "init_student": args.init_student,
                 "init_teachers": args.init_teachers,

@@ -34,7 +34,8 @@ pub struct Args {
     /// e.g. `250..` to leave out pairs a model was fine-tuned on.
     #[arg(long)]
     range: Option<String>,
-    /// Print JSON (keys `recall_at_1 recall_at_5 recall_at_10`; a list when several models).
+    /// Print JSON (keys `recall_at_1 recall_at_5 recall_at_10`, `distinguishable_recall` (@1, @5,
+    /// @10) and `distinguishable_queries`; a list when several models).
     #[arg(long)]
     json: bool,
 }
@@ -179,13 +180,27 @@ pub fn run(args: Args) -> Result<()> {
                 .as_ref()
                 .map_or(String::new(), |r| format!(", files {r}"))
         );
+        let distinguishable = reports.first().map_or(0, |r| r.distinguishable_queries);
         println!(
-            "{:<10} {:>9} {:>9} {:>10} {:>12}",
-            "model", "recall@1", "recall@5", "recall@10", "ms/image"
+            "all {} queries, and the {distinguishable} distinguishable ones (no near-duplicate of \
+             the true place beyond the tolerance: a standing vehicle or a black frame repeats it)",
+            q.len()
+        );
+        println!(
+            "{:<10} {:>9} {:>9} {:>10} {:>9} {:>9} {:>10} {:>12}",
+            "model",
+            "recall@1",
+            "recall@5",
+            "recall@10",
+            "dist. @1",
+            "dist. @5",
+            "dist. @10",
+            "ms/image"
         );
         for r in &reports {
+            let [d1, d5, d10] = r.distinguishable_recall.unwrap_or([f64::NAN; 3]);
             println!(
-                "{:<10} {:>9.3} {:>9.3} {:>10.3} {:>12.3}",
+                "{:<10} {:>9.3} {:>9.3} {:>10.3} {d1:>9.3} {d5:>9.3} {d10:>10.3} {:>12.3}",
                 r.model, r.recall_at_1, r.recall_at_5, r.recall_at_10, r.ms_per_image
             );
         }

@@ -2,9 +2,17 @@
 //! database image `j` show the same place when `|i - j| <= tolerance` (file order, as in the
 //! Nordland fixture where the same file name is the same place). The metric is
 //! [`crate::eval::recall_at_n`] with a [`ToleranceWindow`].
+//!
+//! Recall is also reported over the **distinguishable** queries alone
+//! ([`distinguishable_queries`]): those whose database image has no near-duplicate outside the
+//! tolerance. Where the vehicle stood still (a station) or saw nothing (a tunnel, a black frame),
+//! tens of database images are the same picture, and which of them ranks first is luck. The
+//! Nordland fixture's held-out files 0..249 hold 94 such queries (black frames 0-16, a station
+//! stop at 128-178, a tunnel at 187-201, a stop at 220-234); benchmarks built on Nordland drop
+//! the stops and tunnels for the same reason.
 
 use super::{Describer, DescriptorDatabase, EntryMeta, PlaceError, QueryOptions};
-use crate::eval::{ToleranceWindow, recall_at_n};
+use crate::eval::{MatchOracle, Subset, ToleranceWindow, recall_at_n};
 use crate::formats::FormatError;
 use crate::input::FrameImage;
 use std::path::{Path, PathBuf};
@@ -23,6 +31,11 @@ pub struct RecallReport {
     pub recall_at_10: f64,
     /// Number of queries.
     pub queries: usize,
+    /// Recall at 1, 5 and 10 over the distinguishable queries ([`distinguishable_queries`]);
+    /// `None` when there is none.
+    pub distinguishable_recall: Option<[f64; 3]>,
+    /// Number of distinguishable queries.
+    pub distinguishable_queries: usize,
     /// Database size.
     pub database: usize,
     /// Tolerance in files.
@@ -67,7 +80,39 @@ pub fn load_images(dir: &Path) -> Result<Vec<FrameImage>, PlaceError> {
         .collect()
 }
 
-/// Describes both image sets with `describer` and measures recall@{1,5,10}.
+/// Gray levels (of 255) below which two images count as the same picture in
+/// [`distinguishable_queries`]: sensor noise between frames of a standing train is 0.2-0.6, two
+/// neighbouring Nordland files of a moving one differ by 8-95.
+pub const DUPLICATE_GRAY_LEVELS: f32 = 2.0;
+
+/// `keep[i]`: whether database image `i` (the true place of query `i`) has no near-duplicate
+/// among the database images more than `tolerance` files away. Near-duplicate: a mean absolute
+/// difference under `max_difference` gray levels (of 255) between the two images' 64 x 32 gray
+/// thumbnails.
+pub fn distinguishable_queries(
+    database: &[FrameImage],
+    tolerance: usize,
+    max_difference: f32,
+) -> Vec<bool> {
+    let thumbs: Vec<Vec<f32>> = database
+        .iter()
+        .map(|im| super::raw::thumbnail(im, 64, 32))
+        .collect();
+    let limit = max_difference / 255.0;
+    (0..thumbs.len())
+        .map(|i| {
+            !thumbs.iter().enumerate().any(|(j, t)| {
+                i.abs_diff(j) > tolerance && {
+                    let sad: f32 = t.iter().zip(&thumbs[i]).map(|(a, b)| (a - b).abs()).sum();
+                    sad < limit * t.len() as f32
+                }
+            })
+        })
+        .collect()
+}
+
+/// Describes both image sets with `describer` and measures recall@{1,5,10}, over all queries and
+/// over the [distinguishable](distinguishable_queries) ones.
 ///
 /// # Errors
 /// [`PlaceError`] if an image cannot be described or the sets are empty.
@@ -108,12 +153,27 @@ pub fn evaluate_recall(
     let r = recall_at_n(&rankings, &oracle, &[1, 5, 10])
         .map_err(|e| PlaceError::Params(e.to_string()))?;
     let (r1, r5, r10) = (r[0], r[1], r[2]);
+    let keep = distinguishable_queries(database, tolerance, DUPLICATE_GRAY_LEVELS);
+    let subset = Subset {
+        oracle: &oracle,
+        keep: &keep,
+    };
+    let distinguishable = (0..queries.len()).filter(|&q| subset.has_match(q)).count();
+    let distinguishable_recall = if distinguishable == 0 {
+        None
+    } else {
+        let d = recall_at_n(&rankings, &subset, &[1, 5, 10])
+            .map_err(|e| PlaceError::Params(e.to_string()))?;
+        Some([d[0], d[1], d[2]])
+    };
     Ok(RecallReport {
         model: describer.name().to_string(),
         recall_at_1: r1,
         recall_at_5: r5,
         recall_at_10: r10,
         queries: queries.len(),
+        distinguishable_recall,
+        distinguishable_queries: distinguishable,
         database: database.len(),
         tolerance,
         ms_per_image: ms,

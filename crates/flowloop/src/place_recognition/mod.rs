@@ -24,7 +24,10 @@ pub use database::{
     BATCH_BLOCK_ROWS, DescriptorDatabase, EntryMeta, QueryOptions, SpatialGate, TemporalWindow,
     dot, l2_normalize,
 };
-pub use eval::{RecallReport, evaluate_recall, image_files, load_images};
+pub use eval::{
+    DUPLICATE_GRAY_LEVELS, RecallReport, distinguishable_queries, evaluate_recall, image_files,
+    load_images,
+};
 pub use index::{CompressedIndex, IndexParams};
 pub use loop_eval::{LoopReport, LoopTruth, evaluate_loops};
 pub use topk::Match;

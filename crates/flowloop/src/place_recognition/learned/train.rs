@@ -67,6 +67,13 @@ pub struct PlaceBank {
     /// Random translation of the hard view by up to this many pixels in x and in y (edge
     /// pixels repeated): real traversals are never pixel-aligned.
     pub max_shift: usize,
+    /// Random zoom of each view, independently: a crop of `1 / z` of the image, `z` uniform in
+    /// `[1, 1 + max_zoom]`, at a random position, resized back (bilinear). The train is never at
+    /// the same spot of the track, nor the car in the same lane (0: none).
+    pub max_zoom: f32,
+    /// Mirror both views of a place left-right with probability 1/2: a mirrored place is
+    /// another plausible place, which doubles a small real bank.
+    pub flip: bool,
     /// Places whose indices differ by at most this are never drawn into one batch (0: any).
     /// For real traversals, where neighbouring frames show nearly the same view and would be
     /// false negatives of each other.
@@ -83,6 +90,8 @@ impl PlaceBank {
             width,
             augment: true,
             max_shift: 0,
+            max_zoom: 0.0,
+            flip: false,
             exclusion: 0,
             images: Vec::new(),
         }
@@ -178,7 +187,10 @@ impl PlaceSource for PlaceBank {
         let mut hard = Vec::with_capacity(places * 3 * h * w);
         for &p in &idx {
             let views = &self.images[p];
+            let mirror = self.flip && rng.random_bool(0.5);
+            let start = easy.len();
             easy.extend_from_slice(&views[0]);
+            self.geometric(&mut easy[start..], mirror, rng);
             let c = rng.random_range(1..views.len());
             let start = hard.len();
             if self.augment {
@@ -191,12 +203,58 @@ impl PlaceSource for PlaceBank {
                 let (dx, dy) = (rng.random_range(-s..=s), rng.random_range(-s..=s));
                 shift(&mut hard[start..], h, w, dx, dy);
             }
+            self.geometric(&mut hard[start..], mirror, rng);
         }
         let dev = Device::Cpu;
         Ok(PlaceBatch {
             easy: Tensor::from_vec(easy, (places, 3, h, w), &dev).map_err(net_err)?,
             hard: Tensor::from_vec(hard, (places, 3, h, w), &dev).map_err(net_err)?,
         })
+    }
+}
+
+impl PlaceBank {
+    /// The mirror (when `mirror`) and the random zoom of one CHW view, in place.
+    fn geometric(&self, chw: &mut [f32], mirror: bool, rng: &mut ChaCha8Rng) {
+        use rand::Rng;
+        let (h, w) = (self.height, self.width);
+        if mirror {
+            for row in chw.chunks_mut(w.max(1)) {
+                row.reverse();
+            }
+        }
+        if self.max_zoom > 0.0 {
+            let z = 1.0 + rng.random_range(0.0..self.max_zoom);
+            let (ch, cw) = (h as f32 / z, w as f32 / z);
+            let (y0, x0) = (
+                rng.random_range(0.0..=h as f32 - ch),
+                rng.random_range(0.0..=w as f32 - cw),
+            );
+            zoom(chw, h, w, x0, y0, cw / w as f32);
+        }
+    }
+}
+
+/// Replaces each plane of a CHW image by the crop at `(x0, y0)` of `scale` times its size,
+/// resampled bilinearly to the full size (pixel centres at `+0.5`).
+fn zoom(chw: &mut [f32], h: usize, w: usize, x0: f32, y0: f32, scale: f32) {
+    let src = chw.to_vec();
+    let sample = |plane: &[f32], x: f32, y: f32| -> f32 {
+        let (x, y) = (x.clamp(0.0, w as f32 - 1.0), y.clamp(0.0, h as f32 - 1.0));
+        let (xi, yi) = (x.floor() as usize, y.floor() as usize);
+        let (x1, y1) = ((xi + 1).min(w - 1), (yi + 1).min(h - 1));
+        let (fx, fy) = (x - xi as f32, y - yi as f32);
+        let top = plane[yi * w + xi] * (1.0 - fx) + plane[yi * w + x1] * fx;
+        let bottom = plane[y1 * w + xi] * (1.0 - fx) + plane[y1 * w + x1] * fx;
+        top * (1.0 - fy) + bottom * fy
+    };
+    for (out, plane) in chw.chunks_mut(h * w).zip(src.chunks(h * w)) {
+        for y in 0..h {
+            let sy = y0 + (y as f32 + 0.5) * scale - 0.5;
+            for x in 0..w {
+                out[y * w + x] = sample(plane, x0 + (x as f32 + 0.5) * scale - 0.5, sy);
+            }
+        }
     }
 }
 
