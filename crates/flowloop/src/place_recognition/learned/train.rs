@@ -804,3 +804,82 @@ pub fn rng(seed: u64) -> ChaCha8Rng {
 pub fn quantizer_step(bits: u32) -> f64 {
     hwgq_step(bits)
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A 2-place bank of 8 x 16 ramps (value = column / 16 in every channel), no photometric
+    /// change.
+    fn ramp_bank() -> PlaceBank {
+        let ramp = image::RgbImage::from_fn(16, 8, |x, _| image::Rgb([(x * 16) as u8; 3]));
+        let mut bank = PlaceBank::new(8, 16);
+        bank.augment = false;
+        for _ in 0..2 {
+            bank.push(&[ramp.clone(), ramp.clone()]).unwrap();
+        }
+        bank
+    }
+
+    fn row(t: &Tensor, view: usize) -> Vec<f32> {
+        t.get(view)
+            .and_then(|v| v.get(0))
+            .and_then(|v| v.get(0))
+            .and_then(|v| v.to_vec1())
+            .unwrap()
+    }
+
+    #[test]
+    fn flip_mirrors_both_views_of_a_place_together() {
+        let mut bank = ramp_bank();
+        bank.flip = true;
+        let mut rng = ChaCha8Rng::seed_from_u64(3);
+        let (mut mirrored, mut kept) = (0, 0);
+        for _ in 0..20 {
+            let b = bank.batch(2, &mut rng).unwrap();
+            for v in 0..2 {
+                let (e, h) = (row(&b.easy, v), row(&b.hard, v));
+                assert_eq!(e, h, "both views mirror or neither");
+                if e[0] > e[15] {
+                    mirrored += 1;
+                } else {
+                    kept += 1;
+                }
+            }
+        }
+        assert!(mirrored > 10 && kept > 10, "{mirrored} mirrored, {kept} kept");
+    }
+
+    #[test]
+    fn zoom_samples_the_crop_bilinearly() {
+        // A ramp x / 16 zoomed 2x from column 4: output column x samples 4 + (x + 0.5) / 2 - 0.5.
+        let (h, w) = (2, 16);
+        let mut img: Vec<f32> = (0..h * w).map(|i| (i % w) as f32 / 16.0).collect();
+        zoom(&mut img, h, w, 4.0, 0.0, 0.5);
+        for x in 0..w {
+            let want = (4.0 + (x as f32 + 0.5) * 0.5 - 0.5) / 16.0;
+            assert!((img[x] - want).abs() < 1e-6, "column {x}: {} vs {want}", img[x]);
+            assert!((img[w + x] - want).abs() < 1e-6);
+        }
+        // Scale 1 at the origin is the identity.
+        let orig: Vec<f32> = (0..h * w).map(|i| (i * 7 % 11) as f32).collect();
+        let mut same = orig.clone();
+        zoom(&mut same, h, w, 0.0, 0.0, 1.0);
+        assert_eq!(same, orig);
+    }
+
+    #[test]
+    fn a_zoomed_view_stays_inside_the_value_range_and_changes() {
+        let mut bank = ramp_bank();
+        bank.max_zoom = 0.5;
+        let mut rng = ChaCha8Rng::seed_from_u64(1);
+        let b = bank.batch(2, &mut rng).unwrap();
+        let (e, h) = (row(&b.easy, 0), row(&b.hard, 0));
+        assert_ne!(e, h, "each view zooms on its own");
+        for v in e.iter().chain(&h) {
+            assert!((0.0..=240.0 / 255.0 + 1e-6).contains(v), "{v}");
+        }
+        // Still increasing left to right (a crop of a ramp).
+        assert!(e.windows(2).all(|p| p[1] >= p[0]), "{e:?}");
+    }
+}
