@@ -1227,6 +1227,36 @@ mod learned {
         assert!(s.recall_at_5 > r.recall_at_5 + 0.06, "{s:?} vs {r:?}");
     }
 
+    /// The student and the raw thumbnail fail on different held-out images: fused with equal
+    /// weights (`vpr-eval --model student+raw`) they reach R@1 0.408 over all 250 queries and
+    /// 0.635 over the 156 distinguishable ones (student alone 0.344 / 0.538, raw 0.276 / 0.417).
+    #[test]
+    fn the_student_fused_with_the_thumbnail_beats_both_on_held_out_nordland() {
+        use flowloop::place_recognition::learned::default_weights_dir;
+        use flowloop::place_recognition::{
+            Describer, FusedDescriber, RawDescriptor, evaluate_recall, load_images,
+        };
+        let root = crate::common::shared_data("vpr/nordland-64x32");
+        let mut db = load_images(&root.join("summer")).expect("summer");
+        let mut q = load_images(&root.join("winter")).expect("winter");
+        db.truncate(250);
+        q.truncate(250);
+        let student =
+            LearnedDescriber::load_student(&default_weights_dir().join("student.safetensors"))
+                .expect("shipped student");
+        let fused = FusedDescriber::new(vec![
+            (Box::new(student) as Box<dyn Describer>, 1.0),
+            (Box::new(RawDescriptor::default()), 1.0),
+        ])
+        .expect("fusion");
+        let r = evaluate_recall(&fused, &db, &q, 1).expect("fused");
+        assert_eq!(r.model, "student+raw");
+        assert!((r.recall_at_1 - 0.408).abs() < 0.0125, "{r:?}");
+        let d = r.distinguishable_recall.expect("156 queries");
+        assert!((d[0] - 0.635).abs() < 0.02, "{r:?}");
+        assert!(d[0] >= 0.60, "{r:?}");
+    }
+
     #[test]
     fn triple_head_descriptors_are_unit_vectors_of_the_configured_size() {
         use flowloop::place_recognition::learned::TripleHeadDescriber;

@@ -2,7 +2,7 @@
 
 use anyhow::{Context, Result, bail};
 use flowloop::place_recognition::{
-    Describer, RawDescriptor, RecallReport, evaluate_recall, load_images,
+    Describer, FusedDescriber, RawDescriptor, RecallReport, evaluate_recall, load_images,
 };
 use std::path::PathBuf;
 
@@ -20,7 +20,9 @@ pub struct Args {
     tolerance: usize,
     /// Models, comma-separated: `student`, `student-NAME` (an ablation's weights), `teacher`
     /// (every teacher), `teacherN`, `raw`, `triple` (the triple head's descriptor on the shared
-    /// flow backbone, shipped `tiny` weights).
+    /// flow backbone, shipped `tiny` weights), or a fusion of them joined by `+`, each with an
+    /// optional weight after `:` (default 1), e.g. `student:0.4+raw:0.6` (the cosine is the
+    /// weighted sum of the parts' cosines).
     #[arg(long, default_value = "student")]
     model: String,
     /// Folder with `student.safetensors` and `teachers.safetensors` (default: the shipped
@@ -119,6 +121,40 @@ fn learned(name: &str, _weights: &Option<PathBuf>) -> Result<Vec<Box<dyn Describ
     bail!("model '{name}' needs the `learned` feature")
 }
 
+/// The describers one model name stands for (`teacher`: every teacher).
+fn describers(name: &str, args: &Args) -> Result<Vec<Box<dyn Describer>>> {
+    if name == "raw" {
+        Ok(vec![Box::new(raw(&args.raw_size)?)])
+    } else {
+        learned(name, &args.weights)
+    }
+}
+
+/// A fusion `A[:W]+B[:W]+...`.
+fn fused(spec: &str, args: &Args) -> Result<FusedDescriber> {
+    let mut parts = Vec::new();
+    for part in spec.split('+').map(str::trim) {
+        let (name, weight) = match part.split_once(':') {
+            Some((n, w)) => (
+                n.trim(),
+                w.trim()
+                    .parse::<f32>()
+                    .with_context(|| format!("--model {spec}: weight of '{n}'"))?,
+            ),
+            None => (part, 1.0),
+        };
+        let mut found = describers(name, args)?;
+        if found.len() != 1 {
+            bail!(
+                "--model {spec}: '{name}' is {} models, a fusion part must be one",
+                found.len()
+            );
+        }
+        parts.extend(found.drain(..).map(|d| (d, weight)));
+    }
+    Ok(FusedDescriber::new(parts)?)
+}
+
 /// Runs `flowloop vpr-eval`.
 pub fn run(args: Args) -> Result<()> {
     let mut models: Vec<Box<dyn Describer>> = Vec::new();
@@ -128,10 +164,10 @@ pub fn run(args: Args) -> Result<()> {
         .map(str::trim)
         .filter(|m| !m.is_empty())
     {
-        if m == "raw" {
-            models.push(Box::new(raw(&args.raw_size)?));
+        if m.contains('+') {
+            models.push(Box::new(fused(m, &args)?));
         } else {
-            models.extend(learned(m, &args.weights)?);
+            models.extend(describers(m, &args)?);
         }
     }
     if models.is_empty() {

@@ -7,6 +7,7 @@
 pub mod closer;
 pub mod database;
 mod eval;
+mod fused;
 mod hamming;
 pub mod index;
 #[cfg(feature = "learned")]
@@ -17,6 +18,7 @@ mod topk;
 pub mod verify;
 
 pub use closer::{CloserStats, CloserTimings, DescriptorLoopCloser, LoopCloserParams};
+pub use fused::FusedDescriber;
 pub use raw::{RawDescriptor, thumbnail};
 pub use verify::{KeyframeFeatures, Rejection, Verified, VerifyParams, verify_pair};
 

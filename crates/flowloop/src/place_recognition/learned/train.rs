@@ -847,7 +847,10 @@ mod tests {
                 }
             }
         }
-        assert!(mirrored > 10 && kept > 10, "{mirrored} mirrored, {kept} kept");
+        assert!(
+            mirrored > 10 && kept > 10,
+            "{mirrored} mirrored, {kept} kept"
+        );
     }
 
     #[test]
@@ -858,7 +861,11 @@ mod tests {
         zoom(&mut img, h, w, 4.0, 0.0, 0.5);
         for x in 0..w {
             let want = (4.0 + (x as f32 + 0.5) * 0.5 - 0.5) / 16.0;
-            assert!((img[x] - want).abs() < 1e-6, "column {x}: {} vs {want}", img[x]);
+            assert!(
+                (img[x] - want).abs() < 1e-6,
+                "column {x}: {} vs {want}",
+                img[x]
+            );
             assert!((img[w + x] - want).abs() < 1e-6);
         }
         // Scale 1 at the origin is the identity.
