@@ -48,9 +48,9 @@ pub struct Args {
     #[arg(long)]
     odometry: Option<OdometryKind>,
     /// Loop closure: the retrieval descriptor, `student` (the distilled recognizer of
-    /// weights/vpr/student.safetensors, compiled in; the default), `raw` (thumbnails) or
-    /// `triple` (the tiny network's MixVPR head), each verified by ORB + 5-point + Sim(3); or
-    /// `none`.
+    /// weights/vpr/student.safetensors, compiled in; the default), `raw` (thumbnails),
+    /// `student+raw` (the two fused, equal weights) or `triple` (the tiny network's MixVPR head),
+    /// each verified by ORB + 5-point + Sim(3); or `none`.
     #[arg(long)]
     loop_closure: Option<LoopClosureKind>,
     /// KITTI camera (0-3).

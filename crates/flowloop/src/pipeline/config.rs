@@ -100,6 +100,11 @@ pub enum LoopClosureKind {
     /// The distilled ASHT-KD student (paper B) of the shipped `weights/vpr/student.safetensors`
     /// (compiled in; needs the `learned` feature, and is the default with it).
     Student,
+    /// The student fused with the raw thumbnail, equal weights
+    /// ([`crate::place_recognition::FusedDescriber`]; needs the `learned` feature): on
+    /// Nordland's held-out files it recalls more than either alone. Written `student+raw`.
+    #[serde(rename = "student+raw")]
+    StudentRaw,
     /// The triple head's MixVPR descriptor of the embedded `tiny` network (paper A; needs the
     /// `learned` feature). It runs its own backbone pass on each keyframe.
     Triple,
@@ -124,9 +129,10 @@ impl std::str::FromStr for LoopClosureKind {
             "none" => Ok(Self::None),
             "raw" => Ok(Self::Raw),
             "student" => Ok(Self::Student),
+            "student+raw" => Ok(Self::StudentRaw),
             "triple" => Ok(Self::Triple),
             other => Err(format!(
-                "unknown loop closure '{other}' (none, raw, student, triple)"
+                "unknown loop closure '{other}' (none, raw, student, student+raw, triple)"
             )),
         }
     }

@@ -969,12 +969,22 @@ fn loop_closer_of(
         #[cfg(feature = "learned")]
         LoopClosureKind::Student => Box::new(DescriptorLoopCloser::student(None, params)?),
         #[cfg(feature = "learned")]
+        LoopClosureKind::StudentRaw => {
+            use crate::place_recognition::{Describer, FusedDescriber, RawDescriptor};
+            let student = crate::place_recognition::learned::LearnedDescriber::shipped_student()?;
+            let fused = FusedDescriber::new(vec![
+                (Box::new(student) as Box<dyn Describer>, 1.0),
+                (Box::new(RawDescriptor::default()), 1.0),
+            ])?;
+            Box::new(DescriptorLoopCloser::new(Box::new(fused), params))
+        }
+        #[cfg(feature = "learned")]
         LoopClosureKind::Triple => Box::new(DescriptorLoopCloser::new(
             Box::new(crate::place_recognition::learned::TripleHeadDescriber::shipped()?),
             params,
         )),
         #[cfg(not(feature = "learned"))]
-        LoopClosureKind::Student | LoopClosureKind::Triple => {
+        LoopClosureKind::Student | LoopClosureKind::StudentRaw | LoopClosureKind::Triple => {
             return Err(ConfigError::MissingFeature {
                 what: "a learned place descriptor",
                 feature: "learned",

@@ -151,6 +151,7 @@ impl DescriptorLoopCloser {
         let name = match describer.name() {
             "raw" => "raw+orb",
             "student" => "student+orb",
+            "student+raw" => "student+raw+orb",
             "triple" => "triple+orb",
             _ => "descriptor+orb",
         };
