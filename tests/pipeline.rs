@@ -147,11 +147,15 @@ fn config_reads_from_toml() {
         ("none", LoopClosureKind::None),
         ("raw", LoopClosureKind::Raw),
         ("student", LoopClosureKind::Student),
+        ("student+raw", LoopClosureKind::StudentRaw),
         ("triple", LoopClosureKind::Triple),
     ] {
         assert_eq!(name.parse::<LoopClosureKind>().unwrap(), kind);
         let b = SlamBuilder::from_toml(&format!("loop_closure = \"{name}\"")).unwrap();
-        let learned = matches!(kind, LoopClosureKind::Student | LoopClosureKind::Triple);
+        let learned = matches!(
+            kind,
+            LoopClosureKind::Student | LoopClosureKind::StudentRaw | LoopClosureKind::Triple
+        );
         if cfg!(feature = "learned") || !learned {
             assert_eq!(
                 b.build().unwrap().has_loop_closer(),
