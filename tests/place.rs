@@ -1202,8 +1202,8 @@ mod learned {
 
     /// The shipped student (fine-tuned on Nordland files 250..499) against the raw thumbnail on
     /// the held-out files 0..249, summer database, winter queries, tolerance 1. Measured: student
-    /// R@1 0.344 / R@5 0.572, raw 0.276 / 0.464 (README, `weights/vpr/provenance.json`); over the
-    /// 156 distinguishable queries R@1 0.538, raw 0.417.
+    /// R@1 0.388 / R@5 0.588, raw 0.276 / 0.464 (README, `weights/vpr/provenance.json`); over the
+    /// 156 distinguishable queries R@1 0.609 (issue #14's goal: 0.60), raw 0.417.
     #[test]
     fn shipped_student_beats_the_raw_baseline_on_held_out_nordland() {
         use flowloop::place_recognition::learned::default_weights_dir;
@@ -1219,17 +1219,18 @@ mod learned {
         let s = evaluate_recall(&student, &db, &q, 1).expect("student");
         let r = evaluate_recall(&RawDescriptor::default(), &db, &q, 1).expect("raw");
         assert!((r.recall_at_1 - 0.276).abs() < 0.0045, "{r:?}");
-        assert!((s.recall_at_1 - 0.344).abs() < 0.0125, "{s:?}");
-        // Over the 156 distinguishable queries: 0.538 (raw 0.417).
+        assert!((s.recall_at_1 - 0.388).abs() < 0.0125, "{s:?}");
+        // Over the 156 distinguishable queries: 0.609 (raw 0.417).
         let d = s.distinguishable_recall.expect("156 queries");
-        assert!((d[0] - 0.538).abs() < 0.02, "{s:?}");
+        assert!((d[0] - 0.609).abs() < 0.02, "{s:?}");
+        assert!(d[0] >= 0.60, "{s:?}");
         assert!(s.recall_at_1 > r.recall_at_1 + 0.04, "{s:?} vs {r:?}");
         assert!(s.recall_at_5 > r.recall_at_5 + 0.06, "{s:?} vs {r:?}");
     }
 
     /// The student and the raw thumbnail fail on different held-out images: fused with equal
-    /// weights (`vpr-eval --model student+raw`) they reach R@1 0.408 over all 250 queries and
-    /// 0.635 over the 156 distinguishable ones (student alone 0.344 / 0.538, raw 0.276 / 0.417).
+    /// weights (`vpr-eval --model student+raw`) they reach R@1 0.424 over all 250 queries and
+    /// 0.654 over the 156 distinguishable ones (student alone 0.388 / 0.609, raw 0.276 / 0.417).
     #[test]
     fn the_student_fused_with_the_thumbnail_beats_both_on_held_out_nordland() {
         use flowloop::place_recognition::learned::default_weights_dir;
@@ -1251,10 +1252,10 @@ mod learned {
         .expect("fusion");
         let r = evaluate_recall(&fused, &db, &q, 1).expect("fused");
         assert_eq!(r.model, "student+raw");
-        assert!((r.recall_at_1 - 0.408).abs() < 0.0125, "{r:?}");
+        assert!((r.recall_at_1 - 0.424).abs() < 0.0125, "{r:?}");
         let d = r.distinguishable_recall.expect("156 queries");
-        assert!((d[0] - 0.635).abs() < 0.02, "{r:?}");
-        assert!(d[0] >= 0.60, "{r:?}");
+        assert!((d[0] - 0.654).abs() < 0.02, "{r:?}");
+        assert!(d[0] >= 0.62, "{r:?}");
     }
 
     #[test]
