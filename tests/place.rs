@@ -1200,14 +1200,11 @@ mod learned {
         );
     }
 
-    /// The shipped student (fine-tuned on Nordland files 250..499) against the raw thumbnail on
-    /// the held-out files 0..249, summer database, winter queries, tolerance 1. Measured: student
-    /// R@1 0.388 / R@5 0.588, raw 0.276 / 0.464 (README, `weights/vpr/provenance.json`); over the
-    /// 156 distinguishable queries R@1 0.609 (issue #14's goal: 0.60), raw 0.417.
-    #[test]
-    fn shipped_student_beats_the_raw_baseline_on_held_out_nordland() {
+    /// Nordland's held-out files 0..249 (summer database, winter queries) and the shipped
+    /// student.
+    fn held_out_nordland_and_student() -> (Vec<FrameImage>, Vec<FrameImage>, LearnedDescriber) {
         use flowloop::place_recognition::learned::default_weights_dir;
-        use flowloop::place_recognition::{RawDescriptor, evaluate_recall, load_images};
+        use flowloop::place_recognition::load_images;
         let root = crate::common::shared_data("vpr/nordland-64x32");
         let mut db = load_images(&root.join("summer")).expect("summer");
         let mut q = load_images(&root.join("winter")).expect("winter");
@@ -1216,6 +1213,17 @@ mod learned {
         let student =
             LearnedDescriber::load_student(&default_weights_dir().join("student.safetensors"))
                 .expect("shipped student");
+        (db, q, student)
+    }
+
+    /// The shipped student (fine-tuned on Nordland files 250..499) against the raw thumbnail on
+    /// the held-out files 0..249, summer database, winter queries, tolerance 1. Measured: student
+    /// R@1 0.388 / R@5 0.588, raw 0.276 / 0.464 (README, `weights/vpr/provenance.json`); over the
+    /// 156 distinguishable queries R@1 0.609 (issue #14's goal: 0.60), raw 0.417.
+    #[test]
+    fn shipped_student_beats_the_raw_baseline_on_held_out_nordland() {
+        use flowloop::place_recognition::{RawDescriptor, evaluate_recall};
+        let (db, q, student) = held_out_nordland_and_student();
         let s = evaluate_recall(&student, &db, &q, 1).expect("student");
         let r = evaluate_recall(&RawDescriptor::default(), &db, &q, 1).expect("raw");
         assert!((r.recall_at_1 - 0.276).abs() < 0.0045, "{r:?}");
@@ -1233,18 +1241,10 @@ mod learned {
     /// 0.654 over the 156 distinguishable ones (student alone 0.388 / 0.609, raw 0.276 / 0.417).
     #[test]
     fn the_student_fused_with_the_thumbnail_beats_both_on_held_out_nordland() {
-        use flowloop::place_recognition::learned::default_weights_dir;
         use flowloop::place_recognition::{
-            Describer, FusedDescriber, RawDescriptor, evaluate_recall, load_images,
+            Describer, FusedDescriber, RawDescriptor, evaluate_recall,
         };
-        let root = crate::common::shared_data("vpr/nordland-64x32");
-        let mut db = load_images(&root.join("summer")).expect("summer");
-        let mut q = load_images(&root.join("winter")).expect("winter");
-        db.truncate(250);
-        q.truncate(250);
-        let student =
-            LearnedDescriber::load_student(&default_weights_dir().join("student.safetensors"))
-                .expect("shipped student");
+        let (db, q, student) = held_out_nordland_and_student();
         let fused = FusedDescriber::new(vec![
             (Box::new(student) as Box<dyn Describer>, 1.0),
             (Box::new(RawDescriptor::default()), 1.0),
