@@ -88,7 +88,7 @@ pub const DUPLICATE_GRAY_LEVELS: f32 = 2.0;
 /// `keep[i]`: whether database image `i` (the true place of query `i`) has no near-duplicate
 /// among the database images more than `tolerance` files away. Near-duplicate: a mean absolute
 /// difference under `max_difference` gray levels (of 255) between the two images' 64 x 32 gray
-/// thumbnails.
+/// thumbnails. Quadratic in the database size (250 images: about 0.1 s), for evaluation sets.
 pub fn distinguishable_queries(
     database: &[FrameImage],
     tolerance: usize,
