@@ -1236,6 +1236,32 @@ mod learned {
         assert!(s.recall_at_5 > r.recall_at_5 + 0.06, "{s:?} vs {r:?}");
     }
 
+    /// The shipped teachers were fine-tuned on Nordland files 250..499 (mirrored at random):
+    /// on the held-out files the best of them, teacher2, beats the raw thumbnail, R@1 0.324 over
+    /// all 250 queries and 0.506 over the 156 distinguishable ones (raw 0.276 / 0.417); the
+    /// student is above it (0.388 / 0.609).
+    #[test]
+    fn the_best_shipped_teacher_beats_the_raw_baseline_on_held_out_nordland() {
+        use flowloop::place_recognition::learned::{default_weights_dir, load_networks};
+        use flowloop::place_recognition::{RawDescriptor, evaluate_recall};
+        let (db, q, _) = held_out_nordland_and_student();
+        let (_, nets) =
+            load_networks(&default_weights_dir().join("teachers.safetensors")).expect("teachers");
+        let (name, net) = nets
+            .into_iter()
+            .find(|(name, _)| name == "teacher2")
+            .expect("teacher2");
+        let t = evaluate_recall(&LearnedDescriber::new(net, name), &db, &q, 1).expect("teacher");
+        let r = evaluate_recall(&RawDescriptor::default(), &db, &q, 1).expect("raw");
+        assert!((t.recall_at_1 - 0.324).abs() < 0.0125, "{t:?}");
+        let (dt, dr) = (
+            t.distinguishable_recall.expect("156")[0],
+            r.distinguishable_recall.expect("156")[0],
+        );
+        assert!((dt - 0.506).abs() < 0.02, "{t:?}");
+        assert!(dt > dr + 0.05, "teacher {dt} vs raw {dr}");
+    }
+
     /// The student and the raw thumbnail fail on different held-out images: fused with equal
     /// weights (`vpr-eval --model student+raw`) they reach R@1 0.424 over all 250 queries and
     /// 0.654 over the 156 distinguishable ones (student alone 0.388 / 0.609, raw 0.276 / 0.417).
