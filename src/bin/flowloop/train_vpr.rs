@@ -10,8 +10,10 @@ use flowloop::place_recognition::learned::{
     KdMode, LearnedDescriber, MixedSource, PlaceBank, PlaceSource, TeacherSet, TrainParams,
     VprNetConfig, load_networks,
 };
+use flowloop::place_recognition::{
+    DUPLICATE_GRAY_LEVELS, distinguishable_queries, evaluate_recall_on, load_images,
+};
 use flowloop::place_recognition::{Describer, PlaceError, RawDescriptor};
-use flowloop::place_recognition::{evaluate_recall, load_images};
 use flowloop_synth::{Condition, TrajectoryKind};
 use flowloop_train::places::{SynthPlaces, Traversals, synth_place_bank, synth_traversals};
 use std::path::PathBuf;
@@ -236,9 +238,10 @@ fn held_out_recall(
     for (name, net) in nets {
         models.push(Box::new(LearnedDescriber::new(net, name)));
     }
+    let keep = distinguishable_queries(db, 1, DUPLICATE_GRAY_LEVELS);
     let mut out = Vec::new();
     for m in &models {
-        let r = evaluate_recall(m.as_ref(), db, q, 1)?;
+        let r = evaluate_recall_on(m.as_ref(), db, q, 1, &keep)?;
         let [d1, d5, _] = r.distinguishable_recall.unwrap_or([f64::NAN; 3]);
         eprintln!(
             "held-out real pairs ({}): {} R@1 {:.3} R@5 {:.3}; the {} distinguishable: R@1 {d1:.3} \
@@ -292,8 +295,9 @@ pub fn run(args: Args) -> Result<()> {
         args.eval_frames
     );
     let held_out = eval_data(args.eval_frames)?;
+    let keep = distinguishable_queries(&held_out.database, 1, DUPLICATE_GRAY_LEVELS);
     let eval = |d: &dyn Describer| -> Result<f64, PlaceError> {
-        Ok(evaluate_recall(d, &held_out.database, &held_out.queries, 1)?.recall_at_1)
+        Ok(evaluate_recall_on(d, &held_out.database, &held_out.queries, 1, &keep)?.recall_at_1)
     };
     let mut source: Box<dyn PlaceSource + '_> = match real.as_mut() {
         Some(r) => Box::new(MixedSource {

@@ -2,7 +2,8 @@
 
 use anyhow::{Context, Result, bail};
 use flowloop::place_recognition::{
-    Describer, FusedDescriber, RawDescriptor, RecallReport, evaluate_recall, load_images,
+    DUPLICATE_GRAY_LEVELS, Describer, FusedDescriber, RawDescriptor, RecallReport,
+    distinguishable_queries, evaluate_recall_on, load_images,
 };
 use std::path::PathBuf;
 
@@ -193,9 +194,16 @@ pub fn run(args: Args) -> Result<()> {
         cut(&mut db, &args.database)?;
         cut(&mut q, &args.queries)?;
     }
+    let keep = distinguishable_queries(&db, args.tolerance, DUPLICATE_GRAY_LEVELS);
     let mut reports: Vec<RecallReport> = Vec::new();
     for m in &models {
-        reports.push(evaluate_recall(m.as_ref(), &db, &q, args.tolerance)?);
+        reports.push(evaluate_recall_on(
+            m.as_ref(),
+            &db,
+            &q,
+            args.tolerance,
+            &keep,
+        )?);
     }
     if args.json {
         let text = if reports.len() == 1 {

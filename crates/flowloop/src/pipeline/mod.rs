@@ -970,13 +970,7 @@ fn loop_closer_of(
         LoopClosureKind::Student => Box::new(DescriptorLoopCloser::student(None, params)?),
         #[cfg(feature = "learned")]
         LoopClosureKind::StudentRaw => {
-            use crate::place_recognition::{Describer, FusedDescriber, RawDescriptor};
-            let student = crate::place_recognition::learned::LearnedDescriber::shipped_student()?;
-            let fused = FusedDescriber::new(vec![
-                (Box::new(student) as Box<dyn Describer>, 1.0),
-                (Box::new(RawDescriptor::default()), 1.0),
-            ])?;
-            Box::new(DescriptorLoopCloser::new(Box::new(fused), params))
+            Box::new(DescriptorLoopCloser::student_with_raw(None, params)?)
         }
         #[cfg(feature = "learned")]
         LoopClosureKind::Triple => Box::new(DescriptorLoopCloser::new(

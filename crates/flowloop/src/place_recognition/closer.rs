@@ -145,6 +145,28 @@ impl DescriptorLoopCloser {
         Ok(Self::new(Box::new(describer), params))
     }
 
+    /// The shipped (or `weights`) student fused with the raw thumbnail, equal weights
+    /// ([`super::FusedDescriber`]; `--loop-closure student+raw`).
+    ///
+    /// # Errors
+    /// As [`DescriptorLoopCloser::student`].
+    #[cfg(feature = "learned")]
+    pub fn student_with_raw(
+        weights: Option<&std::path::Path>,
+        params: LoopCloserParams,
+    ) -> Result<Self, PlaceError> {
+        use super::learned::LearnedDescriber;
+        let student = match weights {
+            Some(path) => LearnedDescriber::load_student(path)?,
+            None => LearnedDescriber::shipped_student()?,
+        };
+        let fused = super::FusedDescriber::new(vec![
+            (Box::new(student) as Box<dyn Describer>, 1.0),
+            (Box::new(super::RawDescriptor::default()), 1.0),
+        ])?;
+        Ok(Self::new(Box::new(fused), params))
+    }
+
     /// A closer with any descriptor.
     pub fn new(describer: Box<dyn Describer>, params: LoopCloserParams) -> Self {
         let dim = describer.dim();

@@ -122,6 +122,23 @@ pub fn evaluate_recall(
     queries: &[FrameImage],
     tolerance: usize,
 ) -> Result<RecallReport, PlaceError> {
+    let keep = distinguishable_queries(database, tolerance, DUPLICATE_GRAY_LEVELS);
+    evaluate_recall_on(describer, database, queries, tolerance, &keep)
+}
+
+/// [`evaluate_recall`] with the distinguishable queries given (`keep`, from
+/// [`distinguishable_queries`] on the same database and tolerance), for evaluating several
+/// describers on one set without recomputing them.
+///
+/// # Errors
+/// As [`evaluate_recall`].
+pub fn evaluate_recall_on(
+    describer: &dyn Describer,
+    database: &[FrameImage],
+    queries: &[FrameImage],
+    tolerance: usize,
+    keep: &[bool],
+) -> Result<RecallReport, PlaceError> {
     if database.is_empty() || queries.is_empty() {
         return Err(PlaceError::Params("empty database or query set".into()));
     }
@@ -153,10 +170,9 @@ pub fn evaluate_recall(
     let r = recall_at_n(&rankings, &oracle, &[1, 5, 10])
         .map_err(|e| PlaceError::Params(e.to_string()))?;
     let (r1, r5, r10) = (r[0], r[1], r[2]);
-    let keep = distinguishable_queries(database, tolerance, DUPLICATE_GRAY_LEVELS);
     let subset = Subset {
         oracle: &oracle,
-        keep: &keep,
+        keep,
     };
     let distinguishable = (0..queries.len()).filter(|&q| subset.has_match(q)).count();
     let distinguishable_recall = if distinguishable == 0 {

@@ -27,8 +27,8 @@ pub use database::{
     dot, l2_normalize,
 };
 pub use eval::{
-    DUPLICATE_GRAY_LEVELS, RecallReport, distinguishable_queries, evaluate_recall, image_files,
-    load_images,
+    DUPLICATE_GRAY_LEVELS, RecallReport, distinguishable_queries, evaluate_recall,
+    evaluate_recall_on, image_files, load_images,
 };
 pub use index::{CompressedIndex, IndexParams};
 pub use loop_eval::{LoopReport, LoopTruth, evaluate_loops};
